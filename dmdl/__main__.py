@@ -1,0 +1,5 @@
+import sys
+
+from dmdl.cli import main
+
+sys.exit(main())

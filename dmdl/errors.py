@@ -1,0 +1,80 @@
+"""The one error hierarchy of dmdl.
+
+Every error a user can cause derives from :class:`DmdlError` and also from the built-in
+that fits it, so ``except ValueError`` in user code keeps working.  Messages say what was
+expected and what came (python-control's style): "expected x of shape (4,) or (N, 4), got (3,)".
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "DmdlError",
+    "ParameterError",
+    "ShapeError",
+    "UnknownNameError",
+    "ControlDesignError",
+    "ScriptError",
+    "PlantFault",
+    "LinkError",
+    "did_you_mean",
+]
+
+import difflib
+from collections.abc import Iterable
+
+
+class DmdlError(Exception):
+    """Root of every dmdl error."""
+
+
+class ParameterError(DmdlError, ValueError):
+    """A parameter is missing, non-finite, out of range or of the wrong kind."""
+
+
+class ShapeError(DmdlError, ValueError):
+    """An array has the wrong shape."""
+
+
+class UnknownNameError(DmdlError, ValueError):
+    """A name (plant, parameter, controller, point...) that is not known.
+
+    Parameters
+    ----------
+    kind : what was looked up ("plant", "parameter of pendulum", ...)
+    name : the name that came
+    valid : the names that would have been accepted
+    """
+
+    def __init__(self, kind: str, name: str, valid: Iterable[str]):
+        self.kind = kind
+        self.name = name
+        self.valid = sorted(valid)
+        msg = f"unknown {kind} {name!r}"
+        hint = did_you_mean(name, self.valid)
+        if hint:
+            msg += f"; did you mean {hint!r}?"
+        if self.valid:
+            msg += f" (valid: {', '.join(self.valid)})"
+        super().__init__(msg)
+
+
+class ControlDesignError(DmdlError, ValueError):
+    """A design that cannot be carried out: a pair that is not stabilisable, an empty region..."""
+
+
+class ScriptError(DmdlError, ValueError):
+    """An error in a choreography script, located in its source (see :mod:`dmdl.parser`)."""
+
+
+class PlantFault(DmdlError, RuntimeError):
+    """A plant backend stopped for a reason outside the script (divergence, NaN, link loss)."""
+
+
+class LinkError(DmdlError, OSError):
+    """The serial link to a rig failed (cannot open, no answer, hang-up, protocol violation)."""
+
+
+def did_you_mean(name: str, candidates: Iterable[str]) -> str | None:
+    """The closest candidate to ``name`` by edit similarity, or None if none is close."""
+    matches = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
+    return matches[0] if matches else None

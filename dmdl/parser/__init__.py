@@ -1,0 +1,1 @@
+"""Choreography language: grammar loading, parsing to an AST with source spans, error rendering."""

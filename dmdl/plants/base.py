@@ -1,0 +1,287 @@
+"""The plant base class: a checked public API over a fast private path.
+
+A :class:`Plant` is a model ``xdot = f(x, u)`` with named states and inputs, bounded inputs,
+named equilibria and an accurate linearisation.  Subclasses are small and data-like (see
+:mod:`dmdl.plants.models`); the base does the checking and reshaping once, so that a model's
+``_f`` only ever sees arrays of shape ``(N, n)`` and ``(N, m)``.
+
+A subclass provides, in the manner of scipy's ``OdeSolver``:
+
+1. ``name`` (catalogue key), ``source`` (the thesis's equation), ``description``;
+2. ``state_names``, ``angles`` (the states that live on the circle), ``input_names``;
+3. ``defaults``: the thesis's parameter values, every one overridable by name, and
+   ``positive``: the parameters that must be > 0;
+4. ``default_u_max``: one bound per input;
+5. ``_f(x, u)``: vectorised dynamics on ``(N, n)`` states and ``(N, m)`` inputs, written with
+   numpy functions that also accept complex arrays (the linearisation uses the complex step);
+6. optionally ``_jacobian(x, u) -> (A, B)``, an analytic linearisation at one point;
+7. ``_equilibria()``: named equilibrium states (with ``u = 0``).
+"""
+
+from __future__ import annotations
+
+__all__ = ["Plant", "wrap_angle"]
+
+import math
+from collections.abc import Mapping
+from types import MappingProxyType
+from typing import ClassVar
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from dmdl.errors import ParameterError, ShapeError, UnknownNameError
+
+FloatArray = NDArray[np.float64]
+
+
+def wrap_angle(a: ArrayLike) -> FloatArray:
+    """Wrap angles to ``[-pi, pi)``."""
+    a = np.asarray(a, dtype=float)
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+class Plant:
+    """A control-affine or general model ``xdot = f(x, u)`` of the thesis.
+
+    Parameters
+    ----------
+    u_max : float or sequence of float, optional
+        The input bound ``|u_i| <= u_max[i]``; defaults to the model's ``default_u_max``.
+    **params : float
+        Overrides of the model's parameters, by name (``load("pendulum", damping=0.5)``).
+    """
+
+    name: ClassVar[str] = ""
+    source: ClassVar[str] = ""
+    description: ClassVar[str] = ""
+    state_names: ClassVar[tuple[str, ...]] = ()
+    angles: ClassVar[tuple[str, ...]] = ()
+    input_names: ClassVar[tuple[str, ...]] = ("u",)
+    defaults: ClassVar[Mapping[str, float]] = {}
+    positive: ClassVar[frozenset[str]] = frozenset()
+    param_doc: ClassVar[Mapping[str, str]] = {}
+    default_u_max: ClassVar[tuple[float, ...]] = (1.0,)
+    departures: ClassVar[tuple[str, ...]] = ()
+    """Where the model departs from the printed thesis (SPEC section 11), for docs and `dmdl plants`."""
+
+    def __init__(self, *, u_max: float | ArrayLike | None = None, **params: float) -> None:
+        unknown = [k for k in params if k not in self.defaults]
+        if unknown:
+            raise UnknownNameError(f"parameter of {self.name}", unknown[0], self.defaults)
+        merged: dict[str, float] = {}
+        for key, default in self.defaults.items():
+            value = params.get(key, default)
+            try:
+                value = float(value)
+            except (TypeError, ValueError):
+                raise ParameterError(
+                    f"parameter {key} of {self.name}: expected a real number, got {value!r}"
+                ) from None
+            if not math.isfinite(value):
+                raise ParameterError(f"parameter {key} of {self.name}: expected a finite number, got {value}")
+            if key in self.positive and value <= 0:
+                raise ParameterError(f"parameter {key} of {self.name}: expected a value > 0, got {value}")
+            merged[key] = value
+        self.params: Mapping[str, float] = MappingProxyType(merged)
+        self.u_max: FloatArray = self._check_bound(self.default_u_max if u_max is None else u_max)
+        self._angle_mask = np.array([s in self.angles for s in self.state_names], dtype=bool)
+        self._setup()
+        self._eq: dict[str, FloatArray] = {k: np.asarray(v, dtype=float) for k, v in self._equilibria().items()}
+
+    # -- what a model provides -------------------------------------------------------------
+
+    def _setup(self) -> None:
+        """Derive constants from ``self.params`` (called once by ``__init__``)."""
+
+    def _f(self, x: NDArray, u: NDArray) -> NDArray:  # pragma: no cover - abstract
+        raise NotImplementedError(f"{type(self).__name__} must implement _f")
+
+    def _equilibria(self) -> dict[str, ArrayLike]:
+        return {}
+
+    _jacobian = None  # optionally a method (x, u) -> (A, B)
+
+    # -- sizes and names -------------------------------------------------------------------
+
+    @property
+    def n_states(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.input_names)
+
+    @property
+    def angle_mask(self) -> NDArray[np.bool_]:
+        """Boolean mask of the states that are angles (live on the circle)."""
+        return self._angle_mask.copy()
+
+    @property
+    def equilibria(self) -> dict[str, FloatArray]:
+        """Named equilibria (state vectors, held with ``u = 0``)."""
+        return {k: v.copy() for k, v in self._eq.items()}
+
+    def state_index(self, name: str) -> int:
+        """Index of a state by name, with a did-you-mean error."""
+        try:
+            return self.state_names.index(name)
+        except ValueError:
+            raise UnknownNameError(f"state of {self.name}", name, self.state_names) from None
+
+    # -- the checked public path -----------------------------------------------------------
+
+    def f(self, x: ArrayLike, u: ArrayLike | float | None = None) -> FloatArray:
+        """The vector field ``f(x, u)``.
+
+        ``x`` has shape ``(n,)`` or ``(N, n)``; ``u`` shape ``(m,)`` (a scalar when m = 1),
+        or ``(N, m)`` with a batch of states, or None for zero input.  The result has the shape
+        of ``x``.  Inputs are *not* saturated here: saturation is the executor's job and is
+        always applied there (see :meth:`saturate`).
+        """
+        xb, ub, single = self._batch(x, u)
+        out = self._f(xb, ub)
+        return out[0] if single else out
+
+    def linearize(self, x: ArrayLike | str, u: ArrayLike | float | None = None) -> tuple[FloatArray, FloatArray]:
+        """Jacobians ``A = df/dx``, ``B = df/du`` at ``(x, u)``; ``x`` may name an equilibrium.
+
+        Analytic where the model gives ``_jacobian``; otherwise the complex-step derivative,
+        which is exact to rounding for the analytic models of the thesis (no subtractive
+        cancellation, unlike finite differences).
+        """
+        if isinstance(x, str):
+            x = self.equilibrium(x)
+        xb, ub, _ = self._batch(x, u, allow_batch=False)
+        x0, u0 = xb[0], ub[0]
+        if self._jacobian is not None:
+            A, B = self._jacobian(x0, u0)
+            return np.asarray(A, dtype=float), np.asarray(B, dtype=float)
+        return self._complex_step(x0, u0)
+
+    def equilibrium(self, name: str) -> FloatArray:
+        """The equilibrium state called ``name``."""
+        try:
+            return self._eq[name].copy()
+        except KeyError:
+            raise UnknownNameError(f"equilibrium of {self.name}", name, self._eq) from None
+
+    def saturate(self, u: ArrayLike) -> FloatArray:
+        """Clip an input to the bound ``|u_i| <= u_max[i]`` (shape ``(m,)`` or ``(N, m)``)."""
+        u = np.asarray(u, dtype=float)
+        return np.clip(u, -self.u_max, self.u_max)
+
+    def wrap(self, x: ArrayLike) -> FloatArray:
+        """Wrap the angle coordinates of ``x`` (shape ``(n,)`` or ``(N, n)``) to ``[-pi, pi)``."""
+        x = np.array(x, dtype=float, copy=True)
+        x[..., self._angle_mask] = wrap_angle(x[..., self._angle_mask])
+        return x
+
+    def difference(self, x: ArrayLike, y: ArrayLike) -> FloatArray:
+        """``x - y`` with angle coordinates compared modulo 2 pi (wrapped to ``[-pi, pi)``)."""
+        d = np.asarray(x, dtype=float) - np.asarray(y, dtype=float)
+        d[..., self._angle_mask] = wrap_angle(d[..., self._angle_mask])
+        return d
+
+    def stationary_residual(self, x: ArrayLike, u_max: ArrayLike | None = None) -> tuple[float, FloatArray]:
+        """How far ``x`` is from being stationary under some admissible input.
+
+        Returns ``(r, u)``: the smallest ``||f(x, u)||`` over ``|u| <= u_max`` and the input that
+        attains it.  The models are control affine, so this is a box-constrained linear least
+        squares problem in ``u`` (solved exactly by ``scipy.optimize.lsq_linear``).
+        """
+        from scipy.optimize import lsq_linear
+
+        bound = self.u_max if u_max is None else self._check_bound(u_max)
+        xb, _, _ = self._batch(x, None, allow_batch=False)
+        f0 = self._f(xb, np.zeros((1, self.n_inputs)))[0]
+        _, B = self.linearize(xb[0], np.zeros(self.n_inputs))
+        if not np.any(B):
+            return float(np.linalg.norm(f0)), np.zeros(self.n_inputs)
+        sol = lsq_linear(B, -f0, bounds=(-bound, bound))
+        u = np.asarray(sol.x, dtype=float)
+        return float(np.linalg.norm(f0 + B @ u)), u
+
+    def describe(self) -> dict[str, object]:
+        """A plain summary (for `dmdl plants` and JSON)."""
+        return {
+            "name": self.name,
+            "source": self.source,
+            "description": self.description,
+            "states": list(self.state_names),
+            "angles": list(self.angles),
+            "inputs": list(self.input_names),
+            "u_max": self.u_max.tolist(),
+            "params": dict(self.params),
+            "equilibria": {k: v.tolist() for k, v in self._eq.items()},
+            "departures": list(self.departures),
+        }
+
+    def __repr__(self) -> str:
+        changed = {k: v for k, v in self.params.items() if v != self.defaults[k]}
+        args = "".join(f", {k}={v!r}" for k, v in changed.items())
+        return f"load({self.name!r}{args})"
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _check_bound(self, u_max: ArrayLike) -> FloatArray:
+        try:
+            b = np.asarray(u_max, dtype=float)
+        except (TypeError, ValueError):
+            raise ParameterError(f"input bound of {self.name}: expected numbers, got {u_max!r}") from None
+        if b.ndim == 0:
+            b = np.full(self.n_inputs, float(b))
+        if b.shape != (self.n_inputs,):
+            raise ShapeError(
+                f"input bound of {self.name}: expected one bound per input ({self.n_inputs}), got shape {b.shape}"
+            )
+        if not np.all(np.isfinite(b)) or np.any(b <= 0):
+            raise ParameterError(f"input bound of {self.name}: expected finite bounds > 0, got {b.tolist()}")
+        return b
+
+    def _batch(
+        self, x: ArrayLike, u: ArrayLike | float | None, allow_batch: bool = True
+    ) -> tuple[NDArray, NDArray, bool]:
+        n, m = self.n_states, self.n_inputs
+        try:
+            xa = np.asarray(x)
+            if not np.iscomplexobj(xa):
+                xa = xa.astype(float)
+        except (TypeError, ValueError):
+            raise ShapeError(f"{self.name}: expected a numeric state, got {x!r}") from None
+        if xa.ndim == 1 and xa.shape[0] == n:
+            single, xb = True, xa[None, :]
+        elif xa.ndim == 2 and xa.shape[1] == n and allow_batch:
+            single, xb = False, xa
+        else:
+            want = f"({n},) or (N, {n})" if allow_batch else f"({n},)"
+            raise ShapeError(f"{self.name}: expected x of shape {want}, got {xa.shape}")
+        N = xb.shape[0]
+        if u is None:
+            ub = np.zeros((N, m))
+        else:
+            try:
+                ua = np.asarray(u)
+                if not np.iscomplexobj(ua):
+                    ua = ua.astype(float)
+            except (TypeError, ValueError):
+                raise ShapeError(f"{self.name}: expected a numeric input, got {u!r}") from None
+            if ua.ndim == 0 and m == 1:
+                ub = np.full((N, 1), ua[()])
+            elif ua.shape == (m,):
+                ub = np.broadcast_to(ua, (N, m))
+            elif ua.ndim == 2 and ua.shape == (N, m) and not single:
+                ub = ua
+            else:
+                want = f"({m},)" + (f" or ({N}, {m})" if not single else "")
+                raise ShapeError(f"{self.name}: expected u of shape {want}, got {ua.shape}")
+        return xb, ub, single
+
+    def _complex_step(self, x0: FloatArray, u0: FloatArray) -> tuple[FloatArray, FloatArray]:
+        n, m = self.n_states, self.n_inputs
+        h = 1e-30
+        z = np.concatenate([x0, u0]).astype(complex)
+        Z = np.tile(z, (n + m, 1)) + 1j * h * np.eye(n + m)
+        F = self._f(Z[:, :n], Z[:, n:])  # row i: f perturbed along coordinate i
+        J = np.imag(F).T / h
+        return J[:, :n].copy(), J[:, n:].copy()

@@ -1,0 +1,66 @@
+"""The rotary single pendulum of Section 3.4 (the vision-based rig of Section 3.1)."""
+
+from __future__ import annotations
+
+__all__ = ["RotaryPendulum"]
+
+import numpy as np
+
+from dmdl.plants.base import Plant
+
+
+class RotaryPendulum(Plant):
+    """Rotary pendulum with motor-acceleration input (3.16), corrected.
+
+    ``theta1ddot = u`` and
+    ``I2 theta2ddot - (1/2) I2 sin(2 theta2) theta1dot^2 - m2l2 g sin theta2 = -u m2l2 L1 cos theta2``.
+
+    Two departures from the printed thesis (SPEC section 11): the centrifugal term carries its
+    ``theta1dot^2`` (as in the double-pendulum model (3.9), of which (3.16) is the restriction),
+    and ``m2l2 = 0.109`` rather than the printed 0.0109, which is what the rig's measured
+    0.88 Hz natural frequency and the printed ``b4 = -3.116`` imply.  Consequently the
+    linearisation at the top is ``a43 = m2l2 g / I2 = 30.55`` (not ``1 + ...`` = 31.57, which
+    comes from linearising the misprinted term) and ``b4 = -m2l2 L1 / I2 = -1.408``.
+    """
+
+    name = "rotary_pendulum"
+    source = "(3.16), corrected"
+    description = "rotary (Furuta) pendulum, motor acceleration input"
+    state_names = ("theta1", "theta1_dot", "theta2", "theta2_dot")
+    angles = ("theta1", "theta2")
+    defaults = {"g": 9.81, "L1": 0.452, "m2l2": 0.109, "I2": 0.035}
+    positive = frozenset({"g", "L1", "I2"})
+    param_doc = {
+        "g": "gravity, N/kg",
+        "L1": "length of the horizontal arm, m",
+        "m2l2": "mass times centre-of-mass distance of the vertical link, kg m (printed 0.0109: misprint)",
+        "I2": "inertia of the vertical link about its joint, kg m^2",
+    }
+    default_u_max = (20.0,)
+    departures = (
+        "(3.16): the -(1/2) I2 sin(2 theta2) term carries theta1dot^2, as in (3.9)",
+        "m2l2 = 0.109, not the printed 0.0109 (0.88 Hz natural frequency; b4 = -3.116 implies it)",
+    )
+
+    def _setup(self):
+        p = self.params
+        self._w0sq = p["m2l2"] * p["g"] / p["I2"]  # (natural frequency)^2 of the link
+        self._b = p["m2l2"] * p["L1"] / p["I2"]
+
+    def _f(self, x, u):
+        v = u[:, 0]
+        th2, th1d = x[:, 2], x[:, 1]
+        acc2 = 0.5 * np.sin(2.0 * th2) * th1d**2 + self._w0sq * np.sin(th2) - v * self._b * np.cos(th2)
+        return np.stack([x[:, 1], v, x[:, 3], acc2], axis=1)
+
+    def _jacobian(self, x, u):
+        th1d, th2, v = x[1], x[2], u[0]
+        A = np.zeros((4, 4))
+        A[0, 1] = A[2, 3] = 1.0
+        A[3, 1] = np.sin(2.0 * th2) * th1d
+        A[3, 2] = np.cos(2.0 * th2) * th1d**2 + self._w0sq * np.cos(th2) + v * self._b * np.sin(th2)
+        B = np.array([[0.0], [1.0], [0.0], [-self._b * np.cos(th2)]])
+        return A, B
+
+    def _equilibria(self):
+        return {"up": [0.0, 0.0, 0.0, 0.0], "down": [0.0, 0.0, np.pi, 0.0]}

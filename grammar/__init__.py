@@ -1,0 +1,1 @@
+"""The dmdl grammar, shipped as package data (``dmdl.grammar``); see ``dmdl.lark``."""
