@@ -23,7 +23,7 @@ from __future__ import annotations
 __all__ = ["Plant", "wrap_angle"]
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from types import MappingProxyType
 from typing import ClassVar
 
@@ -102,7 +102,19 @@ class Plant:
 
     _jacobian = None  # optionally a method (x, u) -> (A, B)
 
+    def _f1(self, x: NDArray, u: NDArray) -> NDArray:
+        """``f`` at one real state ``(n,)`` and input ``(m,)``: the integrator's hot path.
+
+        Models may override it with scalar ``math`` code, several times faster than the
+        batched numpy path for the small states of the thesis.
+        """
+        return self._f(x[None, :], u[None, :])[0]
+
     # -- sizes and names -------------------------------------------------------------------
+
+    def rhs(self) -> Callable[[NDArray, NDArray], NDArray]:
+        """The unchecked single-state vector field ``(x, u) -> xdot`` for integrators."""
+        return self._f1
 
     @property
     def n_states(self) -> int:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 __all__ = ["CartPendulum"]
 
+import math
+
 import numpy as np
 
 from dmdl.plants.base import Plant
@@ -29,6 +31,11 @@ class CartPendulum(Plant):
         s, c = np.sin(x[:, 2]), np.cos(x[:, 2])
         v = u[:, 0]
         return np.stack([x[:, 1], v, x[:, 3], s + v * c], axis=1)
+
+    def _f1(self, x, u):
+        _, th1d, th2, th2d = x.tolist()
+        v = float(u[0])
+        return np.array((th1d, v, th2d, math.sin(th2) + v * math.cos(th2)))
 
     def _jacobian(self, x, u):
         s, c = np.sin(x[2]), np.cos(x[2])

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 __all__ = ["DampedPendulum"]
 
+import math
+
 import numpy as np
 
 from dmdl.plants.base import Plant
@@ -29,6 +31,10 @@ class DampedPendulum(Plant):
     def _f(self, x, u):
         c = self.params["damping"]
         return np.stack([x[:, 1], -c * x[:, 1] - np.sin(x[:, 0]) + u[:, 0]], axis=1)
+
+    def _f1(self, x, u):
+        th, thd = x.tolist()
+        return np.array((thd, -self.params["damping"] * thd - math.sin(th) + float(u[0])))
 
     def _jacobian(self, x, u):
         c = self.params["damping"]

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 __all__ = ["RotaryPendulum"]
 
+import math
+
 import numpy as np
 
 from dmdl.plants.base import Plant
@@ -52,6 +54,12 @@ class RotaryPendulum(Plant):
         th2, th1d = x[:, 2], x[:, 1]
         acc2 = 0.5 * np.sin(2.0 * th2) * th1d**2 + self._w0sq * np.sin(th2) - v * self._b * np.cos(th2)
         return np.stack([x[:, 1], v, x[:, 3], acc2], axis=1)
+
+    def _f1(self, x, u):
+        _, th1d, th2, th2d = x.tolist()
+        v = float(u[0])
+        s, c = math.sin(th2), math.cos(th2)
+        return np.array((th1d, v, th2d, s * c * th1d * th1d + self._w0sq * s - v * self._b * c))
 
     def _jacobian(self, x, u):
         th1d, th2, v = x[1], x[2], u[0]

@@ -1,0 +1,352 @@
+"""Run a :class:`~dmdl.automaton.plan.Plan` as a hybrid automaton on a plant backend.
+
+The control law is sampled and held at the plan's rate, as on the rig.  At each sample the
+executor, in this order: checks the state is finite; checks the running hold's invariant
+(leaving its region of attraction is a fault unless the script says otherwise); evaluates the
+ending conditions of the running atom (duration, ``until`` guard, a train's natural end, the
+run's total time) and takes every transition that fires, hybrid time ``(t, j)`` counting the
+jumps; asks the controller for ``u``; saturates it; logs the row; steps the backend.
+
+In simulation a guard that fires at a sample is also located in continuous time on the
+integrator's dense output (reported as ``t_located``); the next mode starts at the sample, as
+on hardware, or at the located time with ``continuous=True``.
+
+Zeno behaviour and chattering end the run with a fault naming the guard, the mode and the
+state: more than ``max_jumps_per_instant`` transitions at one sample, or more than
+``max_jumps_per_second`` in any second.  Normal endings are a :class:`RunResult` with a status.
+"""
+
+from __future__ import annotations
+
+__all__ = ["RunResult", "Executor", "run_plan", "Observer"]
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import brentq
+
+from dmdl.automaton.guards import Guard, GuardContext
+from dmdl.automaton.plan import AtomPlan, Plan
+from dmdl.errors import DmdlError, PlantFault
+from dmdl.io.log import RunLog
+from dmdl.plants.sim import Backend
+
+
+@dataclass
+class RunResult:
+    """How a run ended: ``status`` is "completed", "faulted" or "aborted"."""
+
+    status: str
+    plant: str
+    duration_s: float
+    atoms: list[dict[str, Any]]
+    transitions: list[dict[str, Any]]
+    final_state: dict[str, float]
+    max_abs_u: float
+    u_max: float | list[float]
+    fault: dict[str, Any] | None = None
+    samples: int = 0
+    link: dict[str, Any] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "completed"
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "status": self.status,
+            "plant": self.plant,
+            "duration_s": round(self.duration_s, 9),
+            "atoms": self.atoms,
+            "transitions": self.transitions,
+            "final_state": self.final_state,
+            "max_abs_u": self.max_abs_u,
+            "u_max": self.u_max,
+            "fault": self.fault,
+            "samples": self.samples,
+        }
+        if self.link is not None:
+            d["link"] = self.link
+        d.update(self.extra)
+        return d
+
+
+class Observer:
+    """Receives the run as it goes (the live display); every method is optional."""
+
+    def on_sample(self, t: float, j: int, mode: str, atom: str, x: NDArray, u: NDArray) -> None: ...
+
+    def on_transition(self, record: dict[str, Any]) -> None: ...
+
+
+class _Fault(Exception):
+    def __init__(self, kind: str, message: str, **info: Any):
+        super().__init__(message)
+        self.kind, self.message, self.info = kind, message, info
+
+
+@dataclass
+class _Active:
+    index: int
+    plan: AtomPlan
+    controller: Any
+    until: Guard | None
+    invariant: Guard | None
+    t_start: float
+    phase: str
+    inv_entered: bool = False
+
+    @property
+    def mode(self) -> str:
+        if len(self.controller.phases) > 1:
+            return f"{self.plan.name}.{self.phase}"
+        return self.plan.name
+
+
+class Executor:
+    """Drives a plan on a backend; see the module docstring for the order of events."""
+
+    def __init__(
+        self,
+        plan: Plan,
+        backend: Backend,
+        *,
+        log: RunLog | None = None,
+        observer: Observer | None = None,
+        until: float | None = None,
+        continuous: bool = False,
+        realtime: bool = False,
+        max_jumps_per_instant: int = 16,
+        max_jumps_per_second: float = 100.0,
+    ) -> None:
+        self.plan = plan
+        self.backend = backend
+        self.plant = plan.plant
+        self.log = log
+        self.observer = observer or Observer()
+        self.until = until
+        self.continuous = continuous and backend.can_locate
+        self.realtime = realtime
+        self.max_jumps_per_instant = max_jumps_per_instant
+        self.max_jumps_per_second = max_jumps_per_second
+        self.transitions: list[dict[str, Any]] = []
+        self.atom_records: list[dict[str, Any]] = []
+        self.j = 0
+        self._jump_times: deque[float] = deque()
+        self.max_abs_u = 0.0
+        self.samples = 0
+
+    # -- helpers ---------------------------------------------------------------------------
+
+    def _ctx(self, act: _Active, t: float, x: NDArray, u: NDArray) -> GuardContext:
+        return GuardContext(t - act.t_start, x, u)
+
+    def _begin(self, index: int, t: float, x: NDArray, u: NDArray) -> _Active:
+        a = self.plan.atoms[index]
+        ctrl = a.make_controller()
+        ctrl.reset(t, x)
+        act = _Active(index, a, ctrl, a.make_until() if a.make_until else None,
+                      a.make_invariant() if a.make_invariant else None, t, ctrl.phase)
+        ctx = self._ctx(act, t, x, u)
+        if act.until is not None:
+            act.until.reset(ctx)
+        if act.invariant is not None:
+            act.invariant.reset(ctx)
+            act.inv_entered = act.invariant.value(ctx) >= 0
+        self.atom_records.append({"name": a.name, "start_s": round(t, 9), "end_s": None, "ended_by": None})
+        return act
+
+    def _jump(self, t: float, src: str, dst: str, guard: str, x: NDArray, t_located: float | None = None) -> None:
+        self.j += 1
+        rec: dict[str, Any] = {"t": round(t, 9), "j": self.j, "from": src, "to": dst, "guard": guard}
+        if t_located is not None:
+            rec["t_located"] = round(t_located, 9)
+        self.transitions.append(rec)
+        if self.log is not None:
+            self.log.transition(rec)
+        self.observer.on_transition(rec)
+        # chattering: too many jumps within the last second
+        self._jump_times.append(t)
+        while self._jump_times and self._jump_times[0] < t - 1.0:
+            self._jump_times.popleft()
+        if len(self._jump_times) > self.max_jumps_per_second:
+            raise _Fault("chattering", f"more than {self.max_jumps_per_second:g} transitions within 1 s "
+                         f"(last: {src} -> {dst} on '{guard}')", guard=guard, mode=src, state=x)
+
+    def _locate(self, guard: Guard, act: _Active, t0: float, t1: float, u: NDArray) -> float | None:
+        """The time in (t0, t1] at which ``guard``'s value reaches 0, on the dense output."""
+        if not (self.backend.can_locate and guard.locatable):
+            return None
+        try:
+            dense = self.backend.dense()  # type: ignore[attr-defined]
+
+            def g(t: float) -> float:
+                return guard.value(GuardContext(t - act.t_start, dense(t), u))
+
+            g0, g1 = g(t0), g(t1)
+            if not (g0 < 0.0 <= g1):
+                return None
+            return float(brentq(g, t0, t1, xtol=1e-12))
+        except (ValueError, ArithmeticError):
+            return None
+
+    def _end_reason(self, act: _Active, t: float, x: NDArray, u: NDArray) -> tuple[str, Guard | None] | None:
+        a = act.plan
+        ctx = self._ctx(act, t, x, u)
+        # the until guard updates its memory at every sample, so evaluate it first
+        if act.until is not None and act.until.fires(ctx):
+            return f"until {act.until.description}", act.until
+        if a.duration is not None and t - act.t_start >= a.duration - 1e-9:
+            return f"after {a.duration:g} s", None
+        if act.controller.finished(t, x):
+            return f"{a.controller_name or a.kind} complete", None
+        return None
+
+    # -- the run ---------------------------------------------------------------------------
+
+    def run(self) -> RunResult:
+        plan, plant = self.plan, self.plant
+        dt = plan.dt
+        u = np.zeros(plant.n_inputs)
+        status, fault = "completed", None
+        act: _Active | None = None
+        t, x = 0.0, plan.x0.copy()
+        t_prev: float | None = None
+        wall0 = time.monotonic()
+        try:
+            t, x = self.backend.start(plan.x0.copy())
+            act = self._begin(0, t, x, u)
+            while True:
+                if not np.all(np.isfinite(x)):
+                    raise _Fault("non-finite", "the state is not finite", mode=act.mode, state=x)
+                ctx = self._ctx(act, t, x, u)
+                if act.invariant is not None:
+                    inside = act.invariant.value(ctx) >= 0
+                    if inside:
+                        act.inv_entered = True
+                    elif act.inv_entered and act.plan.on_exit == "fault":
+                        raise _Fault("left-region", f"left {act.invariant.description} during hold "
+                                     f"'{act.plan.name}'", guard=act.invariant.description, mode=act.mode, state=x)
+                if self.until is not None and t >= self.until - 1e-9:
+                    self._close_atom(t, f"--until {self.until:g} s")
+                    break
+                if plan.duration is not None and t >= plan.duration - 1e-9:
+                    self._close_atom(t, f"run for {plan.duration:g} s")
+                    break
+                # every transition that fires at this sample (bounded: Zeno is a fault)
+                jumps_here = 0
+                finished = False
+                while (reason := self._end_reason(act, t, x, u)) is not None:
+                    why, guard = reason
+                    t_loc = None
+                    if guard is not None and t_prev is not None and jumps_here == 0:
+                        t_loc = self._locate(guard, act, t_prev, t, u)
+                    if t_loc is not None and self.continuous and t_loc < t - 1e-12:
+                        t = t_loc
+                        x = self.backend.dense()(t)  # type: ignore[attr-defined]
+                        self.backend.rewind(t, x)  # type: ignore[attr-defined]
+                    src = act.mode
+                    self._close_atom(t, why)
+                    nxt = act.index + 1
+                    if nxt >= len(plan.atoms):
+                        if plan.duration is None:
+                            self._jump(t, src, "end", why, x, t_loc)
+                            finished = True
+                            break
+                        # the run has time left but no atom: the string's last atom keeps running
+                        raise _Fault("no-atom", f"atom '{act.plan.name}' ended at t = {t:.3f} s, before the "
+                                     f"run's {plan.duration:g} s, and no atom follows", mode=src, state=x)
+                    act = self._begin(nxt, t, x, u)
+                    self._jump(t, src, act.mode, why, x, t_loc)
+                    jumps_here += 1
+                    if jumps_here > self.max_jumps_per_instant:
+                        raise _Fault("zeno", f"{jumps_here} transitions at t = {t:.4f} s without time passing "
+                                     f"(last guard '{why}')", guard=why, mode=act.mode, state=x)
+                if finished:
+                    break
+                u_raw = act.controller(t, x)
+                if act.controller.phase != act.phase:
+                    src = act.mode
+                    act.phase = act.controller.phase
+                    self._jump(t, src, act.mode, act.controller.phase_reason or f"phase {act.phase}", x)
+                if not np.all(np.isfinite(u_raw)):
+                    raise _Fault("non-finite-input", f"controller of '{act.plan.name}' returned {u_raw.tolist()}",
+                                 mode=act.mode, state=x)
+                u = np.clip(u_raw, -plan.u_max, plan.u_max)
+                self.max_abs_u = max(self.max_abs_u, float(np.max(np.abs(u))))
+                if self.log is not None:
+                    self.log.row(t, self.j, act.mode, act.plan.name, u, x)
+                self.samples += 1
+                self.observer.on_sample(t, self.j, act.mode, act.plan.name, x, u)
+                if self.realtime:
+                    lag = (wall0 + t + dt) - time.monotonic()
+                    if lag > 0:
+                        time.sleep(lag)
+                t_prev = t
+                t, x = self.backend.step(u)
+        except _Fault as f:
+            status = "faulted"
+            fault = self._fault_record(f.kind, f.message, t, act, f.info.get("state", x), f.info.get("guard"))
+        except PlantFault as exc:
+            status = "faulted"
+            fault = self._fault_record("plant", str(exc), t, act, x, None)
+        except KeyboardInterrupt:
+            status = "aborted"
+            fault = None
+            if act is not None:
+                self._close_atom(t, "interrupted")
+        except DmdlError as exc:
+            status = "faulted"
+            fault = self._fault_record("error", str(exc), t, act, x, None)
+        finally:
+            self.backend.stop()
+            if self.log is not None:
+                self.log.close()
+        if status == "faulted" and act is not None:
+            self._close_atom(t, "fault")
+        return RunResult(
+            status=status,
+            plant=plant.name,
+            duration_s=float(t),
+            atoms=self.atom_records,
+            transitions=self.transitions,
+            final_state={n: float(v) for n, v in zip(plant.state_names, x)},
+            max_abs_u=self.max_abs_u,
+            u_max=float(plan.u_max[0]) if plan.u_max.size == 1 else plan.u_max.tolist(),
+            fault=fault,
+            samples=self.samples,
+            link=self.backend.link_stats(),
+        )
+
+    def _close_atom(self, t: float, why: str) -> None:
+        if self.atom_records and self.atom_records[-1]["end_s"] is None:
+            self.atom_records[-1]["end_s"] = round(t, 9)
+            self.atom_records[-1]["ended_by"] = why
+
+    def _fault_record(self, kind: str, message: str, t: float, act: _Active | None, x: Any,
+                      guard: str | None) -> dict[str, Any]:
+        x = np.asarray(x, dtype=float)
+        return {
+            "kind": kind,
+            "message": message,
+            "t": round(float(t), 9),
+            "mode": act.mode if act else None,
+            "atom": act.plan.name if act else None,
+            "guard": guard,
+            "state": {n: (float(v) if math.isfinite(v) else None) for n, v in zip(self.plant.state_names, x)},
+        }
+
+
+def run_plan(plan: Plan, backend: Backend | None = None, **kwargs: Any) -> RunResult:
+    """Run ``plan`` on ``backend`` (default: the simulated plant at the plan's rate)."""
+    if backend is None:
+        from dmdl.plants.sim import SimBackend
+
+        backend = SimBackend(plan.plant, plan.rate_hz, u_max=plan.u_max)
+    return Executor(plan, backend, **kwargs).run()

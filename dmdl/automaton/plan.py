@@ -1,0 +1,80 @@
+"""The executable form of a checked script: a flat string of atom uses with their laws.
+
+The checker (:mod:`dmdl.checker`) resolves names, expands ``repeat`` and sub-choreographies,
+designs each controller on the plant model and produces a :class:`Plan`; the automaton and the
+executor need nothing else.  Factories rather than instances, because guards and controllers
+carry memory and each use of an atom starts fresh.
+"""
+
+from __future__ import annotations
+
+__all__ = ["AtomPlan", "Plan"]
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dmdl.automaton.guards import Guard
+from dmdl.control.base import Controller
+from dmdl.plants.base import Plant
+
+
+@dataclass
+class AtomPlan:
+    """One use of an atom in the string.
+
+    ``kind`` is hold, move, turn, circle or affine.  The atom ends at the first of: its
+    ``duration`` elapsed, its ``until`` guard firing (an MDLe interrupt or a move's ending
+    guard), its controller's natural end (a pulse train's last pulse).  ``invariant`` is a
+    guard whose value must stay >= 0 once it has been (a hold's region of attraction);
+    leaving it is a fault when ``on_exit`` is "fault".
+    """
+
+    name: str
+    kind: str
+    make_controller: Callable[[], Controller]
+    source: str
+    target: str
+    duration: float | None = None
+    make_until: Callable[[], Guard] | None = None
+    make_invariant: Callable[[], Guard] | None = None
+    on_exit: str = "fault"
+    controller_name: str = ""
+    region: Any = None  # the hold's bounded-input region of attraction, for plots
+    point: NDArray | None = None  # the hold's point, for plots
+    description: str = ""
+
+
+@dataclass
+class Plan:
+    """A checked, designed choreography ready to run."""
+
+    plant: Plant
+    rate_hz: float
+    u_max: NDArray
+    x0: NDArray
+    atoms: list[AtomPlan]
+    duration: float | None = None  # ``run ... for T``: the string's total time
+    start: str = ""  # the start point's name
+    filename: str = "<string>"
+    energy: Callable[[NDArray], float] | None = None
+    points: dict[str, NDArray] = field(default_factory=dict)
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def nominal_duration(self) -> float | None:
+        """The run's planned length when it is known in advance (for progress bars)."""
+        if self.duration is not None:
+            return self.duration
+        if all(a.duration is not None for a in self.atoms):
+            return float(sum(a.duration for a in self.atoms))  # type: ignore[misc]
+        return None
+
+    def __post_init__(self) -> None:
+        self.x0 = np.asarray(self.x0, dtype=float)
+        self.u_max = np.asarray(self.u_max, dtype=float)
