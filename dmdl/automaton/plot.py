@@ -1,0 +1,129 @@
+"""Pictures of a run (the ``plot`` extra, matplotlib).
+
+Left: states and input against time, the modes as coloured bands, transitions as dashed
+lines, the input bound as dotted lines.  Right: the phase portrait of the pendulum link with
+the region of attraction of each hold drawn as the slice of ``L`` (Thm 4.1.2) through the
+hold's point in that link's plane.
+"""
+
+from __future__ import annotations
+
+__all__ = ["plot_run", "PlotUnavailable"]
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dmdl.automaton.history import History
+from dmdl.automaton.plan import Plan
+from dmdl.errors import DmdlError
+
+
+class PlotUnavailable(DmdlError, ImportError):
+    """matplotlib is not installed."""
+
+
+def _link_index(plan: Plan) -> tuple[int, int] | None:
+    """The pendulum link's angle and velocity columns: the last angle with a ``_dot`` partner."""
+    names = plan.plant.state_names
+    for name in reversed(plan.plant.angles):
+        if f"{name}_dot" in names:
+            return names.index(name), names.index(f"{name}_dot")
+    if len(names) >= 2:
+        return 0, 1
+    return None
+
+
+def plot_run(history: History, plan: Plan, path: str | Path, result: Any = None) -> Path:
+    """Write the run's picture to ``path`` (PNG, SVG or PDF by suffix)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise PlotUnavailable(
+            "plotting needs matplotlib: install the plot extra with  pip install 'dmdl[plot]'"
+        ) from None
+    t, x, u = history.arrays()
+    plant = plan.plant
+    n, m = plant.n_states, plant.n_inputs
+    link = _link_index(plan)
+    fig = plt.figure(figsize=(14, 2.0 * (n + m) ** 0.8 + 2.5), constrained_layout=True)
+    grid = fig.add_gridspec(n + m, 2, width_ratios=[2.2, 1])
+    axes = [fig.add_subplot(grid[i, 0]) for i in range(n + m)]
+    for a in axes[1:]:
+        a.sharex(axes[0])
+    segments = history.segments()
+    modes = list(dict.fromkeys(s[0] for s in segments))
+    palette = plt.get_cmap("tab10")
+    colour = {mode: palette(i % 10) for i, mode in enumerate(modes)}
+    for ax in axes:
+        for mode, t0, t1 in segments:
+            ax.axvspan(t0, t1 if t1 > t0 else t0 + plan.dt, color=colour[mode], alpha=0.13, lw=0)
+        for tr in history.transitions:
+            ax.axvline(tr.get("t_located", tr["t"]), color="0.35", ls="--", lw=0.7)
+        ax.grid(alpha=0.3)
+    for i, name in enumerate(plant.state_names):
+        axes[i].plot(t, x[:, i], color="C0", lw=1.2)
+        axes[i].set_ylabel(name)
+    for k in range(m):
+        ax = axes[n + k]
+        ax.step(t, u[:, k], where="post", color="C3", lw=1.0)
+        ax.axhline(plan.u_max[k], color="C3", ls=":", lw=0.8)
+        ax.axhline(-plan.u_max[k], color="C3", ls=":", lw=0.8)
+        ax.set_ylabel(plant.input_names[k])
+    axes[-1].set_xlabel("t (s)")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=colour[mo], alpha=0.35) for mo in modes]
+    axes[0].legend(handles, modes, loc="upper right", fontsize=8, ncol=min(len(modes), 4), framealpha=0.8)
+    title = f"{Path(plan.filename).name}: {plant.name}"
+    if result is not None:
+        title += f"  ({result.status}, {result.duration_s:.2f} s, max |u| = {result.max_abs_u:.3g})"
+    axes[0].set_title(title, loc="left", fontsize=10)
+    # phase portrait of the link, with each hold's region of attraction
+    ph = fig.add_subplot(grid[:, 1])
+    if link is not None:
+        i, j = link
+        ang = x[:, i]
+        is_angle = plant.state_names[i] in plant.angles
+        shown = np.unwrap(ang) if is_angle else ang
+        for mode, t0, t1 in segments:
+            sel = (t >= t0) & (t <= t1)
+            ph.plot(shown[sel], x[sel, j], color=colour[mode], lw=1.0)
+        ph.plot(shown[0], x[0, j], "ko", ms=4, label="start")
+        ph.plot(shown[-1], x[-1, j], "k*", ms=8, label="end")
+        _draw_regions(ph, plan, i, j, shown, x[:, j])
+        ph.set_xlabel(f"{plant.state_names[i]} (rad)" if is_angle else plant.state_names[i])
+        ph.set_ylabel(plant.state_names[j])
+        ph.set_title("phase portrait of the link; shaded: hold regions of attraction (slice)", fontsize=9)
+        ph.legend(fontsize=8, loc="lower right")
+        ph.grid(alpha=0.3)
+    out = Path(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _draw_regions(ax: Any, plan: Plan, i: int, j: int, ang: np.ndarray, vel: np.ndarray) -> None:
+    drawn = set()
+    lo, hi = float(np.min(ang)), float(np.max(ang))
+    vlo, vhi = float(np.min(vel)), float(np.max(vel))
+    pad_a, pad_v = 0.15 * (hi - lo) + 0.2, 0.15 * (vhi - vlo) + 0.2
+    A, V = np.meshgrid(np.linspace(lo - pad_a, hi + pad_a, 240), np.linspace(vlo - pad_v, vhi + pad_v, 200))
+    for atom in plan.atoms:
+        if atom.region is None or atom.point is None or atom.name in drawn:
+            continue
+        drawn.add(atom.name)
+        pts = np.tile(atom.point, (A.size, 1))
+        pts[:, i] = A.ravel()
+        pts[:, j] = V.ravel()
+        try:
+            marg = np.asarray(atom.region.margin(pts), dtype=float).reshape(A.shape)
+        except Exception:  # a region that cannot be sliced is simply not drawn
+            continue
+        if np.any(marg >= 0):
+            ax.contourf(A, V, marg, levels=[0, np.inf], colors=["C2"], alpha=0.25)
+            ax.contour(A, V, marg, levels=[0], colors=["C2"], linewidths=1.0)
+            k = np.unravel_index(np.argmax(marg), marg.shape)
+            ax.annotate(f"L({atom.name})", (A[k], V[k]), fontsize=8, color="C2")

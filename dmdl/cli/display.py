@@ -1,0 +1,91 @@
+"""Live progress of a run: a rich display on a terminal, plain lines otherwise."""
+
+from __future__ import annotations
+
+__all__ = ["make_observer"]
+
+import sys
+import time
+from typing import Any, TextIO
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dmdl.automaton.executor import Observer
+
+
+class PlainObserver(Observer):
+    """One line per transition (and nothing per sample): readable in logs and pipes."""
+
+    def __init__(self, stream: TextIO):
+        self.stream = stream
+
+    def on_transition(self, record: dict[str, Any]) -> None:
+        loc = f" (located at {record['t_located']:.4f} s)" if "t_located" in record else ""
+        print(f"t = {record['t']:8.3f} s  j = {record['j']:3d}  {record['from']} -> {record['to']}  "
+              f"[{record['guard']}]{loc}", file=self.stream, flush=True)
+
+
+class LiveObserver(Observer):
+    """A rich Live panel: progress over the script's duration, atom and mode, key states, u."""
+
+    def __init__(self, stream: TextIO, state_names: list[str], total: float | None, u_max: NDArray,
+                 refresh_hz: float = 12.0):
+        from rich.console import Console
+        from rich.live import Live
+
+        self.console = Console(file=stream)
+        self.state_names = state_names
+        self.total = total
+        self.u_max = u_max
+        self.period = 1.0 / refresh_hz
+        self._last = 0.0
+        self._events: list[str] = []
+        self.live = Live(console=self.console, refresh_per_second=refresh_hz, transient=False)
+        self.live.start()
+
+    def _render(self, t: float, j: int, mode: str, atom: str, x: NDArray, u: NDArray) -> Any:
+        from rich.table import Table
+        from rich.progress_bar import ProgressBar
+
+        tab = Table.grid(padding=(0, 2))
+        tab.add_column(justify="right", style="bold")
+        tab.add_column()
+        if self.total:
+            tab.add_row("time", ProgressBar(total=self.total, completed=min(t, self.total), width=40))
+            tab.add_row("", f"{t:7.2f} / {self.total:.2f} s")
+        else:
+            tab.add_row("time", f"{t:7.2f} s")
+        tab.add_row("atom", f"[cyan]{atom}[/]   mode [magenta]{mode}[/]   j = {j}")
+        tab.add_row("state", "  ".join(f"{n} {v:+.3f}" for n, v in zip(self.state_names, x)))
+        frac = float(np.max(np.abs(u) / self.u_max))
+        colour = "red" if frac >= 0.999 else "yellow" if frac > 0.8 else "green"
+        tab.add_row("u", f"[{colour}]" + "  ".join(f"{v:+8.3f}" for v in u) + "[/]"
+                    + f"   (|u| <= {'/'.join(f'{b:g}' for b in self.u_max)})")
+        for e in self._events[-4:]:
+            tab.add_row("", f"[dim]{e}[/]")
+        return tab
+
+    def on_sample(self, t: float, j: int, mode: str, atom: str, x: NDArray, u: NDArray) -> None:
+        now = time.monotonic()
+        if now - self._last >= self.period:
+            self._last = now
+            self.live.update(self._render(t, j, mode, atom, x, u))
+
+    def on_transition(self, record: dict[str, Any]) -> None:
+        self._events.append(f"t = {record['t']:.3f} s: {record['from']} -> {record['to']} [{record['guard']}]")
+
+    def close(self) -> None:
+        self.live.stop()
+
+
+def make_observer(stream: TextIO | None, state_names: list[str], total: float | None,
+                  u_max: NDArray) -> Observer:
+    """A live display on a terminal, plain transition lines otherwise, nothing for None."""
+    if stream is None:
+        return Observer()
+    if stream.isatty():
+        return LiveObserver(stream, state_names, total, u_max)
+    return PlainObserver(stream)
+
+
