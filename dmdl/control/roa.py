@@ -390,6 +390,34 @@ class Region:
                 m = m / math.sqrt(self.alpha0)
         return float(m[0]) if single else m
 
+    def guard_margin(self, x: NDArray) -> float:
+        """:meth:`margin` with ``normalized=True`` at one state, without the checks: a guard's hot path.
+
+        The executor evaluates a hold's region at every control sample; for the hyper-cylinder
+        and single-ellipsoid cases this is the closed form on preallocated data, several times
+        faster than the batched path; a segment falls back to :meth:`margin`.
+        """
+        if self.empty or (self.stationary is not None and self.stationary.kind != "line"):
+            return float(self.margin(x, normalized=True))
+        fast = self.__dict__.get("_fast")
+        if fast is None:
+            if self.stationary is not None:
+                w = self.stationary.w
+                Kw = self.K @ w
+                P = np.eye(self.n) - np.outer(w, Kw) / float(w @ Kw)  # removes the Ker A coordinate
+                M = P.T @ self.K @ P
+            else:
+                M = self.K
+            fast = (M, math.sqrt(self.alpha0), self.angles.copy(), self.center.copy())
+            self._fast = fast
+        M, r0, ang, c = fast
+        dx = x - c
+        dx[ang] = (dx[ang] + math.pi) % (2.0 * math.pi) - math.pi
+        m = r0 - math.sqrt(max(float(dx @ M @ dx), 0.0))
+        if self.limit is not None:
+            m = min(m, float(np.min(self._box_scale * (self.limit - np.abs(dx)))))
+        return m / r0
+
     def contains(self, x: ArrayLike) -> bool | NDArray[np.bool_]:
         """True where ``x`` lies in ``L`` (Thm 4.1.2), i.e. where :meth:`margin` is ``>= 0``."""
         m = self.margin(x)  # negative everywhere for an empty region

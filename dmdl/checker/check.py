@@ -1,0 +1,917 @@
+"""The semantic passes over a parsed script, ending in an executable :class:`Plan`.
+
+In order, each reporting every error it finds (not only the first), located in the source:
+
+1. the plant: catalogue name, parameter overrides, input bounds (> 0, one per input), rate;
+2. points and orbits: coordinates by name, values as angles or numbers; **physics**: a point
+   must be stationary for some admissible input (``min |f(x, u)|`` over ``|u| <= u_max``), the
+   feed-forward it needs is kept for the hold;
+3. atoms: points exist, controllers exist and serve the atom's kind, parameters exist and have
+   the right dimension and shape; each controller is designed on the model (a hold whose
+   linearisation is not stabilisable, or whose bounded-input region of attraction is empty,
+   is an error); triggers compile; a move's ending ``in roa(X)`` names a hold at its target;
+4. the string: ``run`` and ``choreography`` items are expanded (``repeat``, sub-choreographies,
+   per-use durations) and **the stationary-point rule** is enforced: each atom begins at the
+   stationary point where the previous one ended (points on angle coordinates compare modulo
+   2 pi; turn atoms add to the winding number, which is tracked); a repeat body ends where it
+   begins; the first atom starts at the plant's start point.
+
+The rule is what makes DMDL context sensitive (thesis Section 2.2, Fig. 2.3, SPEC section 1).
+"""
+
+from __future__ import annotations
+
+__all__ = ["CheckResult", "check_source", "check_file", "check_bytes", "check_script", "ScriptFileError"]
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dmdl.automaton import guards as G
+from dmdl.automaton.plan import AtomPlan, Plan
+from dmdl.checker.runtime import CompileError, RuntimeNames, compile_expr
+from dmdl.control import library
+from dmdl.errors import DmdlError, did_you_mean
+from dmdl.parser import ast
+from dmdl.parser.diagnostics import Diagnostic, ScriptErrors
+from dmdl.parser.expr import Value, evaluate
+from dmdl.parser.units import FREQUENCY, TIME
+from dmdl.plants import CATALOGUE, model_class
+from dmdl.plants.base import Plant, wrap_angle
+
+DEFAULT_RATE_HZ = 60.0
+MAX_USES = 200_000  # expanded string length: a repeat bomb is an error, not a hang
+STATIONARY_TOL = 1e-6
+
+
+@dataclass
+class PointInfo:
+    name: str
+    state: NDArray
+    span: ast.Span
+    kind: str = "point"  # point or orbit
+    u_eq: NDArray | None = None
+    orbit: ast.OrbitDecl | None = None
+
+
+@dataclass(frozen=True)
+class Location:
+    """Where the plant is between atoms: a stationary point and the winding of its angles."""
+
+    point: str
+    winding: tuple[int, ...] = ()
+
+    def describe(self) -> str:
+        w = [n for n in self.winding if n]
+        return self.point + (f" (winding {', '.join(map(str, self.winding))})" if w else "")
+
+
+@dataclass
+class AtomInfo:
+    decl: ast.Atom
+    name: str
+    kind: str
+    source: str | None  # None: context free (MDL affine atom)
+    target: str | None
+    turns: int = 0
+    design: library.Design | None = None
+    duration: float | None = None
+    make_until: Callable[[], G.Guard] | None = None
+    handles_exit: bool = False
+    ok: bool = True
+
+
+@dataclass
+class CheckResult:
+    """The outcome of a check: ``ok``, every diagnostic, and when valid the plan to run."""
+
+    ok: bool
+    diagnostics: list[Diagnostic]
+    source: str
+    filename: str
+    script: ast.Script | None = None
+    plan: Plan | None = None
+    atoms: list[dict[str, Any]] = field(default_factory=list)
+    plant: Plant | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def render(self) -> str:
+        return "\n".join(d.render(self.source) for d in self.diagnostics)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "ok": self.ok,
+            "errors": [d.to_json() for d in self.diagnostics if d.severity == "error"],
+            "warnings": [d.to_json() for d in self.diagnostics if d.severity == "warning"],
+            "atoms": self.atoms,
+        }
+
+
+class _Checker:
+    def __init__(self, script: ast.Script):
+        self.script = script
+        self.diags: list[Diagnostic] = []
+        self.plant: Plant | None = None
+        self.rate = DEFAULT_RATE_HZ
+        self.points: dict[str, PointInfo] = {}
+        self.atoms: dict[str, AtomInfo] = {}
+        self.choreos: dict[str, ast.ChoreographyDecl] = {}
+        self.energy: Callable[[Any], float] | None = None
+
+    # -- reporting -------------------------------------------------------------------------
+
+    def error(self, code: str, message: str, span: ast.Span, hint: str | None = None,
+              related: tuple[tuple[ast.Span, str], ...] = ()) -> None:
+        self.diags.append(Diagnostic(code, message, span, hint, related))
+
+    def warn(self, code: str, message: str, span: ast.Span, hint: str | None = None) -> None:
+        self.diags.append(Diagnostic(code, message, span, hint, severity="warning"))
+
+    def _absorb(self, exc: ScriptErrors) -> None:
+        self.diags.extend(exc.diagnostics)
+
+    def value(self, e: ast.Expr) -> Value | None:
+        try:
+            return evaluate(e)
+        except ScriptErrors as exc:
+            self._absorb(exc)
+            return None
+
+    def convert(self, e: ast.Expr, how: Callable[[Value], Any]) -> Any:
+        v = self.value(e)
+        if v is None:
+            return None
+        try:
+            return how(v)
+        except ScriptErrors as exc:
+            self._absorb(exc)
+            return None
+
+    # -- 1. the plant ----------------------------------------------------------------------
+
+    def check_plant(self) -> None:
+        decl = self.script.plant
+        name = decl.name.id
+        if name not in CATALOGUE:
+            guess = did_you_mean(name, CATALOGUE)
+            self.error("unknown-plant", f"unknown plant {name!r}", decl.name.span,
+                       f"did you mean {guess!r}?" if guess else f"plants: {', '.join(CATALOGUE)} (see `dmdl plants`)")
+            return
+        cls = model_class(name)
+        params: dict[str, float] = {}
+        seen: dict[str, ast.Span] = {}
+        for kw in decl.params:
+            key = kw.name.id
+            if key in seen:
+                self.error("duplicate-parameter", f"parameter {key} given twice", kw.name.span,
+                           related=((seen[key], "first given here"),))
+                continue
+            seen[key] = kw.name.span
+            if key not in cls.defaults:
+                guess = did_you_mean(key, cls.defaults)
+                valid = ", ".join(cls.defaults) or "none"
+                self.error("unknown-parameter", f"{name} has no parameter {key!r}", kw.name.span,
+                           f"did you mean {guess!r}?" if guess else f"parameters of {name}: {valid}")
+                continue
+            v = self.convert(kw.value, Value.as_number)
+            if v is not None:
+                params[key] = v
+        bounds = list(cls.default_u_max)
+        seen_in: dict[str, ast.Span] = {}
+        for ib in decl.inputs:
+            iname = ib.input.id
+            if iname not in cls.input_names:
+                guess = did_you_mean(iname, cls.input_names)
+                self.error("unknown-input", f"{name} has no input {iname!r}", ib.input.span,
+                           f"did you mean {guess!r}?" if guess else f"inputs of {name}: {', '.join(cls.input_names)}")
+                continue
+            if iname in seen_in:
+                self.error("duplicate-bound", f"input {iname} bounded twice", ib.span,
+                           related=((seen_in[iname], "first bound here"),))
+                continue
+            seen_in[iname] = ib.span
+            v = self.value(ib.bound)
+            if v is None:
+                continue
+            if not v.is_scalar:
+                self.error("wrong-shape", f"expected one number for the bound of {iname}, got {v.describe()}", ib.bound.span)
+                continue
+            if v.dim.time > 0:
+                self.error("wrong-dimension", f"expected an input bound in plant units, got {v.describe()}",
+                           ib.bound.span, "the input is the motor acceleration: write e.g. `20 rad/s^2` or a plain number")
+                continue
+            if not (v.data > 0) or not math.isfinite(v.data):
+                self.error("bad-bound", f"the input bound must be > 0, got {v.data:g}", ib.bound.span,
+                           f"write `|{iname}| <= {abs(v.data) if v.data else 1:g}`")
+                continue
+            bounds[cls.input_names.index(iname)] = float(v.data)
+        if decl.rate is not None:
+            r = self.convert(decl.rate, Value.as_frequency)
+            if r is not None:
+                if r <= 0 or not math.isfinite(r):
+                    self.error("bad-rate", f"the control rate must be > 0, got {r:g} Hz", decl.rate.span)
+                elif r > 100_000:
+                    self.error("bad-rate", f"a control rate of {r:g} Hz is beyond any rig", decl.rate.span,
+                               "rigs sample at 50-1000 Hz")
+                else:
+                    self.rate = r
+        try:
+            self.plant = cls(u_max=bounds, **params)
+        except DmdlError as exc:
+            self.error("bad-plant", str(exc), decl.span)
+            return
+        try:
+            from dmdl.control.swingup import link_energy
+
+            self.energy = link_energy(self.plant)  # type: ignore[assignment]
+        except DmdlError:
+            self.energy = None
+
+    # -- 2. points and orbits ---------------------------------------------------------------
+
+    def state_of(self, node: ast.StateLiteral | ast.Expr) -> NDArray | None:
+        plant = self.plant
+        assert plant is not None
+        if isinstance(node, ast.StateLiteral):
+            x = np.zeros(plant.n_states)
+            seen: dict[str, ast.Span] = {}
+            ok = True
+            for c in node.coords:
+                n = c.name.id
+                if n not in plant.state_names:
+                    guess = did_you_mean(n, plant.state_names)
+                    self.error("unknown-state", f"{plant.name} has no state {n!r}", c.name.span,
+                               f"did you mean {guess!r}?" if guess else f"states: {', '.join(plant.state_names)}")
+                    ok = False
+                    continue
+                if n in seen:
+                    self.error("duplicate-coordinate", f"coordinate {n} given twice", c.name.span,
+                               related=((seen[n], "first given here"),))
+                    ok = False
+                    continue
+                seen[n] = c.name.span
+                v = self.value(c.value)
+                if v is None:
+                    ok = False
+                    continue
+                if not v.is_scalar or v.dim.time > 0:
+                    hint = "an angle is a plain number, `pi`, or has rad/deg" if n in plant.angles else None
+                    if not v.is_scalar:
+                        self.error("wrong-shape", f"expected a number for {n}, got {v.describe()}", c.value.span, hint)
+                    else:
+                        self.error("wrong-dimension", f"expected a value for {n}, got {v.describe()}", c.value.span, hint)
+                    ok = False
+                    continue
+                x[plant.state_index(n)] = float(v.data)
+            return x if ok else None
+        vec = self.convert(node, lambda v: v.as_vector(plant.n_states))
+        return None if vec is None else np.asarray(vec, dtype=float)
+
+    def check_points(self) -> None:
+        plant = self.plant
+        assert plant is not None
+        # the plant's named equilibria are points of every script, unless redeclared
+        for name, x in plant.equilibria.items():
+            self.points[name] = PointInfo(name, x, self.script.plant.name.span, "equilibrium")
+        declared: dict[str, ast.Span] = {}
+        for p in self.script.points:
+            name = p.name.id
+            if name in declared:
+                self.error("duplicate-point", f"point {name} is defined twice", p.name.span,
+                           related=((declared[name], "first defined here"),))
+                continue
+            declared[name] = p.name.span
+            x = self.state_of(p.value)
+            if x is None:
+                continue
+            r, u = plant.stationary_residual(x)
+            if r > STATIONARY_TOL * (1 + float(np.linalg.norm(x))):
+                near = min(plant.equilibria.items(), key=lambda kv: float(np.linalg.norm(plant.difference(x, kv[1]))),
+                           default=None)
+                hint = f"the nearest equilibrium of {plant.name} is {near[0]} = {_fmt_state(plant, near[1])}" if near else None
+                self.error("not-stationary",
+                           f"point {name} is not stationary for any |u| <= {_fmt_bound(plant.u_max)}: "
+                           f"the smallest |f(x, u)| is {r:.3g}", p.value.span, hint)
+                continue
+            self.points[name] = PointInfo(name, x, p.name.span, u_eq=u if np.any(np.abs(u) > 1e-12) else None)
+        for o in self.script.orbits:
+            name = o.name.id
+            if name in declared:
+                self.error("duplicate-point", f"{name} is already defined", o.name.span,
+                           related=((declared[name], "first defined here"),))
+                continue
+            declared[name] = o.name.span
+            around = None
+            if o.around is not None:
+                if o.around.id not in self.points:
+                    self._unknown("point", o.around.id, o.around.span, self.points)
+                    continue
+                around = self.points[o.around.id].state
+            cname = o.controller.name.id
+            if cname not in library.CONTROLLERS:
+                self._unknown("controller", cname, o.controller.name.span, library.CONTROLLERS)
+                continue
+            self.points[name] = PointInfo(name, around if around is not None else np.zeros(plant.n_states),
+                                          o.name.span, "orbit", orbit=o)
+
+    def _unknown(self, kind: str, name: str, span: ast.Span, valid: Any, extra: str = "") -> None:
+        guess = did_you_mean(name, list(valid))
+        names = ", ".join(sorted(valid))
+        self.error(f"unknown-{kind}", f"unknown {kind} {name!r}{extra}", span,
+                   f"did you mean {guess!r}?" if guess else (f"{kind}s: {names}" if names else f"no {kind}s are defined"))
+
+    # -- 3. atoms --------------------------------------------------------------------------
+
+    def check_atoms(self) -> None:
+        declared: dict[str, ast.Span] = {}
+        for a in self.script.atoms:
+            name = a.name.id
+            if name in declared:
+                self.error("duplicate-atom", f"atom {name} is defined twice", a.name.span,
+                           related=((declared[name], "first defined here"),))
+                continue
+            declared[name] = a.name.span
+            info = self._atom_info(a)
+            if info is not None:
+                self.atoms[name] = info
+        # designs and triggers need every atom's kind known (in roa(X) may name a later atom)
+        for info in self.atoms.values():
+            self._design(info)
+        for info in self.atoms.values():
+            self._triggers(info)
+
+    def _point(self, n: ast.Name, *, orbit_ok: bool = False, point_ok: bool = True) -> str | None:
+        p = self.points.get(n.id)
+        if p is None:
+            valid = [k for k, v in self.points.items() if (v.kind == "orbit") == (orbit_ok and not point_ok) or
+                     (orbit_ok and point_ok)]
+            self._unknown("point" if point_ok else "orbit", n.id, n.span, valid)
+            return None
+        if p.kind == "orbit" and not orbit_ok:
+            self.error("orbit-not-point", f"{n.id} is a periodic orbit, not a point", n.span,
+                       "hold a point; to follow an orbit write `circle ORBIT with ...`")
+            return None
+        if p.kind != "orbit" and not point_ok:
+            self.error("point-not-orbit", f"{n.id} is a point, not a periodic orbit", n.span,
+                       "declare the orbit with `orbit NAME = circling(...) around POINT`")
+            return None
+        return n.id
+
+    def _atom_info(self, a: ast.Atom) -> AtomInfo | None:
+        if isinstance(a, ast.HoldAtom):
+            p = self._point(a.point)
+            info = AtomInfo(a, a.name.id, "hold", p, p)
+        elif isinstance(a, ast.MoveAtom):
+            s = self._point(a.source, orbit_ok=True)
+            t = self._point(a.target, orbit_ok=True)
+            info = AtomInfo(a, a.name.id, "move", s, t)
+            if a.until is None and a.duration is None:
+                self.error("move-never-ends", f"move {a.name.id} has no ending guard", a.span,
+                           f"end it on a guard: `... until in roa(ATOM)` or `... until near {a.target.id} within 0.1`")
+                info.ok = False
+        elif isinstance(a, ast.TurnAtom):
+            p = self._point(a.point)
+            n = self.convert(a.count, lambda v: v.as_integer())
+            info = AtomInfo(a, a.name.id, "turn", p, p, turns=n or 0)
+            if n is not None and n == 0:
+                self.error("zero-turns", "a turn atom must turn at least once (or -1 for the other way)", a.count.span)
+                info.ok = False
+        elif isinstance(a, ast.CircleAtom):
+            o = self._point(a.orbit, orbit_ok=True, point_ok=False)
+            info = AtomInfo(a, a.name.id, "circle", o, o)
+        elif isinstance(a, ast.AffineAtom):
+            info = AtomInfo(a, a.name.id, "affine", None, None)
+        else:  # pragma: no cover - the parser builds only these
+            return None
+        if a.duration is not None:
+            d = self.convert(a.duration.value, Value.as_time)
+            if d is not None and d <= 0:
+                self.error("bad-duration", f"a duration must be > 0, got {d:g} s", a.duration.span)
+            elif d is not None:
+                info.duration = d
+        if (info.kind in ("hold", "move", "turn", "circle") and info.source is None):
+            info.ok = False
+        return info
+
+    def _controller_params(self, call: ast.ControllerCall, cspec: library.ControllerSpec) -> dict[str, Any] | None:
+        params: dict[str, Any] = {}
+        ok = True
+        seen: dict[str, ast.Span] = {}
+        for kw in call.kwargs:
+            key = kw.name.id
+            if key in seen:
+                self.error("duplicate-parameter", f"parameter {key} given twice", kw.name.span,
+                           related=((seen[key], "first given here"),))
+                ok = False
+                continue
+            seen[key] = kw.name.span
+            ps = cspec.params.get(key)
+            if ps is None:
+                guess = did_you_mean(key, cspec.params)
+                self.error("unknown-parameter", f"{cspec.name} has no parameter {key!r}", kw.name.span,
+                           f"did you mean {guess!r}?" if guess else
+                           f"parameters of {cspec.name}: {', '.join(cspec.params) or 'none'}")
+                ok = False
+                continue
+            conv = {
+                "number": Value.as_number, "time": Value.as_time, "frequency": Value.as_frequency,
+                "angle": Value.as_angle, "int": lambda v: v.as_integer(),
+                "vector": lambda v: v.as_vector(), "matrix": lambda v: v.as_matrix(),
+            }[ps.kind]
+            if ps.kind == "matrix":
+                conv = _matrix_or_scalar
+            val = self.convert(kw.value, conv)
+            if val is None:
+                ok = False
+                continue
+            params[key] = val
+        for key, ps in cspec.params.items():
+            if ps.required and key not in params:
+                self.error("missing-parameter", f"{cspec.name} needs the parameter {key}", call.span,
+                           f"{key}: {ps.doc}")
+                ok = False
+        return params if ok else None
+
+    def _design(self, info: AtomInfo) -> None:
+        plant = self.plant
+        assert plant is not None
+        a = info.decl
+        call = a.call if isinstance(a, ast.AffineAtom) else a.controller
+        cname = call.name.id
+        cspec = library.CONTROLLERS.get(cname)
+        if cspec is None:
+            self._unknown("controller", cname, call.name.span, library.CONTROLLERS)
+            info.ok = False
+            return
+        if info.kind not in cspec.kinds:
+            fits = [c.name for c in library.CONTROLLERS.values() if info.kind in c.kinds]
+            self.error("wrong-controller", f"{cname} cannot serve a {info.kind} atom (it serves "
+                       f"{', '.join(sorted(cspec.kinds))})", call.name.span,
+                       f"controllers for {info.kind}: {', '.join(fits)}")
+            info.ok = False
+            return
+        params = self._controller_params(call, cspec)
+        if params is None or not info.ok:
+            info.ok = False
+            return
+        src = self.points[info.source] if info.source else None
+        tgt = self.points[info.target] if info.target else None
+        req = library.DesignRequest(
+            plant=plant, kind=info.kind,
+            source=src.state if src else np.zeros(plant.n_states),
+            target=tgt.state if tgt else np.zeros(plant.n_states),
+            u_max=plant.u_max, rate_hz=self.rate, params=params, turns=info.turns,
+            u_eq=tgt.u_eq if tgt else None,
+        )
+        if tgt is not None and tgt.kind == "orbit" and tgt.orbit is not None:
+            req.params.setdefault("orbit", tgt.orbit)
+        try:
+            info.design = library.design(cname, req)
+        except DmdlError as exc:
+            code = "not-stabilisable" if "stabilis" in str(exc) else "design-failed"
+            self.error(code, f"{info.kind} {info.name}: {exc}", call.span,
+                       "choose another point or controller, or other weights" if info.kind == "hold" else None)
+            info.ok = False
+            return
+        region = info.design.region
+        if info.kind == "hold" and region is not None and region.empty:
+            self.error("empty-region", f"hold {info.name}: the region of attraction under |u| <= "
+                       f"{_fmt_bound(plant.u_max)} is empty: {region.describe()}", call.span,
+                       "the point needs more input than the bound leaves to the feedback")
+            info.ok = False
+
+    def _triggers(self, info: AtomInfo) -> None:
+        a = info.decl
+        if a.until is None or not info.ok:
+            return
+        factory = self.trigger(a.until, info)
+        if factory is not None:
+            info.make_until = factory
+
+    def trigger(self, t: ast.Trigger, owner: AtomInfo) -> Callable[[], G.Guard] | None:
+        """A factory of fresh guards for trigger ``t`` (or None after reporting errors)."""
+        plant = self.plant
+        assert plant is not None
+        names = RuntimeNames(plant.state_names, plant.input_names, self.energy)
+        text = _source_text(self.script.source, t.span)
+        try:
+            if isinstance(t, ast.After):
+                T = self.convert(t.duration, Value.as_time)
+                if T is None:
+                    return None
+                return lambda: G.after(T)
+            if isinstance(t, ast.Compare):
+                lf, rf = compile_expr(t.left, names), compile_expr(t.right, names)
+                op = t.op
+                if op in (">", ">="):
+                    fn = (lambda c: lf(c) - rf(c)) if op == ">=" else (lambda c: lf(c) - rf(c) - 1e-12)
+                elif op in ("<", "<="):
+                    fn = (lambda c: rf(c) - lf(c)) if op == "<=" else (lambda c: rf(c) - lf(c) - 1e-12)
+                elif op == "==":
+                    fn = lambda c: 1e-9 - abs(lf(c) - rf(c))  # noqa: E731
+                else:
+                    fn = lambda c: abs(lf(c) - rf(c)) - 1e-9  # noqa: E731
+                return lambda: G.Level(fn, text)
+            if isinstance(t, ast.Crosses):
+                n = t.coord.id
+                if n not in plant.state_names:
+                    self._unknown("state", n, t.coord.span, plant.state_names)
+                    return None
+                i = plant.state_index(n)
+                v = self.convert(t.value, Value.as_number)
+                if v is None:
+                    return None
+                direction = {"upward": 1, "downward": -1, None: 0}[t.direction]
+                if n in plant.angles:
+                    fn = lambda c, i=i, v=v: float(wrap_angle(c.x[i] - v))  # noqa: E731
+                    jump = math.pi
+                else:
+                    fn = lambda c, i=i, v=v: float(c.x[i] - v)  # noqa: E731
+                    jump = math.inf
+                return lambda: G.Crossing(fn, text, direction=direction, jump=jump, hysteresis=1e-3)
+            if isinstance(t, ast.InRoa):
+                target = self.atoms.get(t.atom.id)
+                if target is None:
+                    self._unknown("atom", t.atom.id, t.atom.span, self.atoms)
+                    return None
+                if target.kind != "hold":
+                    self.error("roa-not-hold", f"in roa({t.atom.id}): {t.atom.id} is a {target.kind} atom; "
+                               "only holds have a region of attraction", t.atom.span)
+                    return None
+                if target.design is None or target.design.region is None:
+                    self.error("no-region", f"in roa({t.atom.id}): the hold has no region of attraction "
+                               "(its design failed or its controller has none)", t.atom.span)
+                    return None
+                if owner.kind == "move" and owner.target is not None and target.source is not None \
+                        and not self.same_point(owner.target, target.source):
+                    self.error("guard-wrong-point",
+                               f"move {owner.name} goes to {owner.target}, but its guard names the hold "
+                               f"{t.atom.id} at {target.source}", t.atom.span,
+                               f"end the move on a hold at {owner.target}",
+                               related=((target.decl.span, f"{t.atom.id} holds {target.source}"),))
+                    return None
+                region = target.design.region
+                if owner.name == target.name:
+                    owner.handles_exit = True
+                return lambda: G.Level(lambda c: region.guard_margin(c.x), text)
+            if isinstance(t, ast.Near):
+                p = self.points.get(t.point.id)
+                if p is None:
+                    self._unknown("point", t.point.id, t.point.span, self.points)
+                    return None
+                r = self.convert(t.radius, Value.as_number)
+                if r is None:
+                    return None
+                if r <= 0:
+                    self.error("bad-radius", f"a radius must be > 0, got {r:g}", t.radius.span)
+                    return None
+                x0 = p.state
+                return lambda: G.Level(lambda c: r - float(np.linalg.norm(plant.difference(c.x, x0))), text)
+            if isinstance(t, (ast.And, ast.Or)):
+                parts = [self.trigger(o, owner) for o in t.operands]
+                if any(p is None for p in parts):
+                    return None
+                cls = G.AllOf if isinstance(t, ast.And) else G.AnyOf
+                return lambda: cls([p() for p in parts], text)  # type: ignore[misc]
+            if isinstance(t, ast.Not):
+                inner = self.trigger(t.operand, owner)
+                if inner is None:
+                    return None
+                if isinstance(t.operand, ast.Crosses):
+                    self.error("not-crossing", "`not` of a crossing is always true between crossings", t.span,
+                               "negate a comparison instead, e.g. `not theta2 > 0.5`")
+                    return None
+                if isinstance(t.operand, ast.InRoa) and t.operand.atom.id == owner.name:
+                    owner.handles_exit = True
+                return lambda: G.Negation([inner()], text)
+        except CompileError as exc:
+            self.error(exc.code, exc.message, exc.span, exc.hint)
+            return None
+        self.error("bad-trigger", "this trigger cannot be used here", t.span)  # pragma: no cover
+        return None
+
+    # -- 4. the string ----------------------------------------------------------------------
+
+    def same_point(self, a: str, b: str) -> bool:
+        if a == b:
+            return True
+        pa, pb = self.points.get(a), self.points.get(b)
+        if pa is None or pb is None or pa.kind == "orbit" or pb.kind == "orbit":
+            return False
+        assert self.plant is not None
+        return bool(np.max(np.abs(self.plant.difference(pa.state, pb.state))) < 1e-9)
+
+    def expand(self, items: tuple[ast.Item, ...], stack: tuple[str, ...], out: list[tuple[AtomInfo, ast.Node, float | None]],
+               outer_duration: float | None = None) -> bool:
+        """Flatten a sequence into ``out`` as (atom, the use's node, duration); False on errors."""
+        ok = True
+        for it in items:
+            if len(out) > MAX_USES:
+                self.error("too-long", f"the expanded string has more than {MAX_USES} atoms", it.span,
+                           "lower the repeat counts")
+                return False
+            if isinstance(it, ast.AtomRef) or isinstance(it, ast.ChoreoRef):
+                n = it.name.id
+                dur = None
+                if it.duration is not None:
+                    dur = self.convert(it.duration.value, Value.as_time)
+                    if dur is not None and dur <= 0:
+                        self.error("bad-duration", f"a duration must be > 0, got {dur:g} s", it.duration.span)
+                        ok = False
+                if n in self.atoms:
+                    out.append((self.atoms[n], it, dur))
+                elif n in self.choreos:
+                    if n in stack:
+                        self.error("recursive-choreography", f"choreography {n} uses itself", it.name.span,
+                                   related=((self.choreos[n].name.span, f"{n} is defined here"),))
+                        ok = False
+                        continue
+                    start = len(out)
+                    ok &= self.expand(self.choreos[n].items, stack + (n,), out)
+                    if dur is not None and len(out) > start:
+                        # a duration on a choreography's use bounds its last atom
+                        a, node, _ = out[-1]
+                        out[-1] = (a, node, dur)
+                else:
+                    known = [*self.atoms, *self.choreos]
+                    if n in self.script_atom_names:
+                        ok = False  # defined but invalid: already reported
+                        continue
+                    self._unknown("atom", n, it.name.span, known)
+                    ok = False
+            elif isinstance(it, ast.Repeat):
+                count = int(it.count.value) if float(it.count.value).is_integer() else -1
+                if count < 1:
+                    self.error("bad-repeat", f"repeat needs a whole number >= 1, got {it.count.text}", it.count.span)
+                    ok = False
+                    continue
+                body: list[tuple[AtomInfo, ast.Node, float | None]] = []
+                ok &= self.expand(it.items, stack, body)
+                if not body:
+                    continue
+                if count * len(body) + len(out) > MAX_USES:
+                    self.error("too-long", f"repeat {count} makes the string longer than {MAX_USES} atoms",
+                               it.count.span, "lower the repeat count")
+                    return False
+                first, last = body[0][0], body[-1][0]
+                if count > 1 and first.source and last.target and not self.same_point(last.target, first.source):
+                    self.error("repeat-not-closed",
+                               f"the repeat body ends at {last.target} but begins at {first.source}, so it "
+                               "cannot follow itself", it.span,
+                               self._bridge_hint(last.target, first.source),
+                               related=((body[-1][1].span, f"{last.name} ends at {last.target}"),
+                                        (body[0][1].span, f"{first.name} begins at {first.source}")))
+                    ok = False
+                for k in range(count):
+                    out.extend(body)
+                    if k == 0 and count > 1:
+                        # the rule is checked on the first pass; later passes repeat it
+                        pass
+                if it.duration is not None:
+                    dur = self.convert(it.duration.value, Value.as_time)
+                    if dur is not None and out:
+                        a, node, _ = out[-1]
+                        out[-1] = (a, node, dur)
+            else:  # pragma: no cover
+                ok = False
+        return ok
+
+    def _bridge_hint(self, frm: str, to: str) -> str | None:
+        bridges = [a.name for a in self.atoms.values() if a.ok and a.source and a.target
+                   and self.same_point(a.source, frm) and self.same_point(a.target, to)]
+        if bridges:
+            return f"insert {bridges[0]} ({frm} -> {to}) between them"
+        return f"no atom of this script goes from {frm} to {to}: define one, e.g. `atom go = move {frm} -> {to} with ...`"
+
+    def check_string(self, items: tuple[ast.Item, ...], run: ast.RunDecl | None) -> list[tuple[AtomInfo, ast.Node, float | None]] | None:
+        uses: list[tuple[AtomInfo, ast.Node, float | None]] = []
+        if not self.expand(items, (), uses):
+            return None
+        if not uses:
+            return uses
+        plant = self.plant
+        assert plant is not None
+        angle_idx = [i for i, n in enumerate(plant.state_names) if n in plant.angles]
+        winding = [0] * len(angle_idx)
+        reported: set[tuple[str, str, int]] = set()
+        prev: tuple[AtomInfo, ast.Node] | None = None
+        here: str | None = self.start_point
+        self.resolved: list[dict[str, Any]] = []
+        ok = True
+        for k, (a, node, _dur) in enumerate(uses):
+            if a.source is not None and here is not None and not self.same_point(here, a.source):
+                key = (here, a.name, id(node))
+                if key not in reported:
+                    reported.add(key)
+                    if prev is None:
+                        self.error("start-mismatch",
+                                   f"the plant starts at {here} but the first atom, {a.name}, begins at {a.source}",
+                                   node.span, self._bridge_hint(here, a.source),
+                                   related=((self.script.plant.span, f"the plant starts at {here}"),))
+                    else:
+                        pa, pnode = prev
+                        self.error("chain-break",
+                                   f"{a.name} begins at {a.source}, but the previous atom, {pa.name}, ends at {here}: "
+                                   "consecutive atoms must share a stationary point", node.span,
+                                   self._bridge_hint(here, a.source),
+                                   related=((pnode.span, f"{pa.name} ends at {here}"),
+                                            (a.decl.span, f"{a.name} begins at {a.source}")))
+                    ok = False
+            if a.kind == "turn" and a.target is not None:
+                # a pulse-train turn adds 2 pi n to the angle it turns (the link of (2.5))
+                link = len(angle_idx) - 1
+                if link >= 0:
+                    winding[link] += a.turns
+            src = a.source if a.source is not None else here
+            tgt = a.target if a.target is not None else here
+            if k < 2000 or k == len(uses) - 1:
+                self.resolved.append({"index": k, "name": a.name, "kind": a.kind, "source": src, "target": tgt,
+                                      "winding": list(winding), "line": node.span.line})
+            here = tgt
+            prev = (a, node)
+        self.final_winding = winding
+        return uses if ok else None
+
+
+def _matrix_or_scalar(v: Value) -> Any:
+    if v.is_scalar:
+        return float(v.as_number())
+    return v.as_matrix()
+
+
+def _fmt_state(plant: Plant, x: NDArray) -> str:
+    parts = [f"{n}: {v:.4g}" for n, v in zip(plant.state_names, x) if abs(v) > 1e-12]
+    return "{" + ", ".join(parts) + "}" if parts else "{} (every state 0)"
+
+
+def _fmt_bound(b: NDArray) -> str:
+    return "/".join(f"{v:g}" for v in b)
+
+
+def _source_text(source: str, span: ast.Span) -> str:
+    return " ".join(source[span.start_pos:span.end_pos].split())
+
+
+def check_script(script: ast.Script) -> CheckResult:
+    """Check a parsed script; see the module docstring for the passes."""
+    c = _Checker(script)
+    c.script_atom_names = {a.name.id for a in script.atoms}  # type: ignore[attr-defined]
+    c.start_point = None  # type: ignore[attr-defined]
+    c.check_plant()
+    result = CheckResult(False, c.diags, script.source, script.filename, script=script)
+    if c.plant is None:
+        return result
+    c.check_points()
+    plant = c.plant
+    # the start: a point, or a state matched to the first atom's point
+    pdecl = script.plant
+    x0: NDArray | None = None
+    start_name: str | None = None
+    if pdecl.start is None:
+        start_name = None
+    elif isinstance(pdecl.start, ast.Name):
+        sp = c.points.get(pdecl.start.id)
+        if sp is None:
+            c._unknown("point", pdecl.start.id, pdecl.start.span, c.points)
+        elif sp.kind == "orbit":
+            c.error("orbit-not-point", "the plant must start at a point, not on an orbit", pdecl.start.span)
+        else:
+            start_name, x0 = sp.name, sp.state.copy()
+    else:
+        x0 = c.state_of(pdecl.start)
+    c.check_atoms()
+    for ch in script.choreographies:
+        if ch.name.id in c.choreos or ch.name.id in c.atoms:
+            first = c.choreos[ch.name.id].name.span if ch.name.id in c.choreos else c.atoms[ch.name.id].decl.name.span
+            c.error("duplicate-choreography", f"{ch.name.id} is defined twice", ch.name.span,
+                    related=((first, "first defined here"),))
+            continue
+        c.choreos[ch.name.id] = ch
+    # the start state: match it to the first atom's source point
+    run = script.run
+    if run is not None and x0 is not None and start_name is None:
+        first_uses: list[tuple[AtomInfo, ast.Node, float | None]] = []
+        c.expand(run.items[:1], (), first_uses)
+        if first_uses and first_uses[0][0].source:
+            a0 = first_uses[0][0]
+            p0 = c.points[a0.source]
+            region = a0.design.region if a0.design else None
+            inside = bool(region.contains(x0)) if region is not None else False
+            dist = float(np.linalg.norm(plant.difference(x0, p0.state)))
+            if inside or dist <= 0.25:
+                start_name = a0.source
+            else:
+                c.error("start-mismatch", f"the start state is {dist:.3g} away from {a0.source}, where the first "
+                        f"atom {a0.name} begins (and outside its region of attraction)", pdecl.start.span,  # type: ignore[union-attr]
+                        f"start at {a0.source}, or nearer to it")
+    if x0 is None and start_name is None:
+        first = None
+        if run is not None:
+            tmp: list[tuple[AtomInfo, ast.Node, float | None]] = []
+            c.expand(run.items[:1], (), tmp)
+            first = tmp[0][0].source if tmp else None
+        if first is not None:
+            start_name, x0 = first, c.points[first].state.copy()
+        else:
+            eq = next(iter(plant.equilibria.items()), None)
+            if eq is not None:
+                start_name, x0 = eq[0], eq[1].copy()
+            else:
+                x0 = np.zeros(plant.n_states)
+    c.start_point = start_name  # type: ignore[attr-defined]
+    # every choreography is checked as a string on its own (its own start is its first atom)
+    for ch in c.choreos.values():
+        saved, c.start_point = c.start_point, None  # type: ignore[attr-defined]
+        c.check_string(ch.items, None)
+        c.start_point = saved  # type: ignore[attr-defined]
+    uses = None
+    total = None
+    if run is not None:
+        if run.duration is not None:
+            total = c.convert(run.duration.value, Value.as_time)
+            if total is not None and total <= 0:
+                c.error("bad-duration", f"a duration must be > 0, got {total:g} s", run.duration.span)
+                total = None
+        uses = c.check_string(run.items, run)
+        if uses:
+            last, lnode, ldur = uses[-1]
+            if total is None and ldur is None and last.duration is None and last.make_until is None \
+                    and not (last.design and last.kind == "turn"):
+                c.error("never-ends", f"the run never ends: its last atom, {last.name}, has no duration or guard",
+                        lnode.span, "give the run a duration: `run ... for 10 s`, or the atom one: `... for 5 s`")
+                uses = None
+    result.atoms = getattr(c, "resolved", [])
+    result.plant = plant
+    errors = [d for d in c.diags if d.severity == "error"]
+    result.diagnostics = sorted(c.diags, key=lambda d: (d.span.line, d.span.column))
+    result.ok = not errors
+    result.info = {"rate_hz": c.rate, "start": start_name, "winding": getattr(c, "final_winding", None)}
+    if result.ok and uses and x0 is not None:
+        result.plan = _plan(c, uses, x0, total, start_name or "", script.filename)
+    return result
+
+
+def _plan(c: _Checker, uses: list[tuple[AtomInfo, ast.Node, float | None]], x0: NDArray, total: float | None,
+          start: str, filename: str) -> Plan:
+    plant = c.plant
+    assert plant is not None
+    atoms: list[AtomPlan] = []
+    for a, _node, dur in uses:
+        d = a.design
+        assert d is not None
+        region = d.region
+        inv = None
+        if a.kind == "hold" and region is not None:
+            inv = (lambda region=region, n=a.name: G.Level(lambda ctx: region.guard_margin(ctx.x),
+                                                          f"the region of attraction L({n})"))
+        call = a.decl.call if isinstance(a.decl, ast.AffineAtom) else a.decl.controller
+        atoms.append(AtomPlan(
+            name=a.name, kind=a.kind, make_controller=d.make,
+            source=a.source or "", target=a.target or "",
+            duration=dur if dur is not None else a.duration,
+            make_until=a.make_until, make_invariant=inv,
+            on_exit="continue" if a.handles_exit else "fault",
+            controller_name=call.name.id, region=region,
+            point=c.points[a.target].state.copy() if a.target and a.kind == "hold" else None,
+        ))
+    return Plan(plant=plant, rate_hz=c.rate, u_max=plant.u_max.copy(), x0=x0, atoms=atoms, duration=total,
+                start=start, filename=filename, energy=c.energy,
+                points={k: v.state for k, v in c.points.items() if v.kind != "orbit"})
+
+
+def check_source(text: str, filename: str = "<string>") -> CheckResult:
+    """Parse and check script text."""
+    return check_bytes(text, filename)
+
+
+class ScriptFileError(DmdlError, OSError):
+    """The script file cannot be read (a usage error: exit 2)."""
+
+
+def check_file(path: str | Path) -> CheckResult:
+    """Read, parse and check a script file; an unreadable file raises :class:`ScriptFileError`."""
+    name = str(path)
+    try:
+        data = Path(path).read_bytes()
+    except IsADirectoryError:
+        raise ScriptFileError(f"cannot read {name}: it is a directory") from None
+    except OSError as exc:
+        raise ScriptFileError(f"cannot read {name}: {exc.strerror or exc}") from None
+    return check_bytes(data, name)
+
+
+def check_bytes(data: bytes | str, filename: str) -> CheckResult:
+    """Parse and check script bytes (decoded as UTF-8) or text."""
+    from dmdl.parser import parse
+
+    try:
+        script = parse(data, filename)
+    except ScriptErrors as exc:
+        text = exc.source if getattr(exc, "source", None) else (data if isinstance(data, str) else data.decode("utf-8", "replace"))
+        return CheckResult(False, list(exc.diagnostics), text, filename)
+    return check_script(script)

@@ -1,0 +1,152 @@
+"""``dmdl run SCRIPT``: check a choreography, then run it on the simulated plant or a rig."""
+
+from __future__ import annotations
+
+__all__ = ["add_parser", "run"]
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from dmdl.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK, EXIT_USAGE
+
+HELP = """\
+Run a choreography: the script is checked first (nothing moves if it is invalid), compiled into
+a hybrid automaton, and executed on the simulated plant (the default) or on a rig over a serial
+port (--device).  The control law is sampled and held at the script's rate; in simulation the
+plant is integrated with error control between samples and guards are located in continuous
+time.  Every input sent is saturated to the script's bound.
+
+examples:
+  dmdl run scripts/swingup.chor
+  dmdl run scripts/swingup.chor --json --log run.csv --plot run.png
+  dmdl run scripts/turns.chor --until 5          stop after 5 s of plant time
+  dmdl run scripts/swingup.chor --realtime       pace the simulation by the wall clock
+  dmdl run scripts/rig_swingup.chor --device /dev/ttyUSB0
+
+logs: PATH.csv has a header  t,j,mode,atom,u,<states>  and one row per control sample,
+flushed as it goes; PATH.jsonl has the same rows as JSON lines with transition records.
+
+exit codes: 0 completed, 1 script rejected by the checker, 2 usage error,
+3 faulted (the plant was stopped safely), 130 interrupted.
+"""
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser("run", help="run a choreography on the simulated plant or a rig", description=HELP,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("script", type=Path, help="the .chor script")
+    p.add_argument("--log", type=Path, metavar="PATH", help="write every sample to PATH (.csv or .jsonl)")
+    p.add_argument("--json", action="store_true", help="print the run's summary as JSON on stdout")
+    p.add_argument("--plot", type=Path, metavar="PATH", help="draw states, input, modes and the phase portrait (PNG)")
+    p.add_argument("--until", type=float, metavar="SECONDS", help="stop after this much plant time")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated measurement noise (default 0)")
+    p.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
+                   help="standard deviation of simulated measurement noise on every state (default 0)")
+    p.add_argument("--realtime", action="store_true", help="pace the run by the wall clock")
+    p.add_argument("--continuous", action="store_true",
+                   help="start each mode at its guard's located time, not at the next sample")
+    p.add_argument("--device", metavar="URL", help="drive a rig: a serial device, socket://host:port, rfc2217://...")
+    p.add_argument("--baud", type=int, default=115200, help="serial speed for --device (default 115200)")
+    p.set_defaults(handler=run)
+    return p
+
+
+def _summary_text(res: Any, plan: Any) -> str:
+    lines = [f"{res.status}: {plan.filename} on {res.plant} ({'rig' if res.link else 'simulated'}), "
+             f"{res.duration_s:.3f} s, {res.samples} samples, j = {len(res.transitions)}"]
+    for a in res.atoms:
+        end = f"{a['end_s']:.3f}" if a["end_s"] is not None else "?"
+        lines.append(f"  {a['name']:<16} {a['start_s']:8.3f} -> {end:>8} s   ended by {a['ended_by']}")
+    hand = [t for t in res.transitions if "roa" in t["guard"]]
+    if hand:
+        t = hand[0]
+        lines.append(f"  hand-off {t['from']} -> {t['to']} at t = {t.get('t_located', t['t']):.3f} s [{t['guard']}]")
+    lines.append("  final state: " + ", ".join(f"{k} = {v:+.4f}" for k, v in res.final_state.items()))
+    lines.append(f"  max |u| = {res.max_abs_u:.4g} (bound {res.u_max})")
+    if res.link:
+        lk = res.link
+        lines.append(f"  link: latency median {lk.get('latency_median_ms')} ms, p99 {lk.get('latency_p99_ms')} ms, "
+                     f"crc errors {lk.get('crc_errors')}, dropped frames {lk.get('dropped_frames')}")
+    if res.fault:
+        f = res.fault
+        lines.append(f"  FAULT [{f['kind']}] at t = {f['t']:.3f} s in mode {f['mode']}: {f['message']}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from dmdl.automaton.executor import Executor
+    from dmdl.automaton.history import History, Tee
+    from dmdl.checker import ScriptFileError, check_file
+    from dmdl.cli.display import make_observer
+    from dmdl.errors import DmdlError
+    from dmdl.io.log import open_log
+    from dmdl.plants.sim import SimBackend
+
+    if args.until is not None and not args.until > 0:
+        print("dmdl run: error: --until must be > 0 seconds", file=sys.stderr)
+        return EXIT_USAGE
+    if args.noise < 0:
+        print("dmdl run: error: --noise must be >= 0", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        result = check_file(args.script)
+    except ScriptFileError as exc:
+        print(f"dmdl run: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if not result.ok:
+        print(result.render(), file=sys.stderr)
+        print(f"{args.script}: rejected by the checker; nothing was run", file=sys.stderr)
+        return EXIT_INVALID
+    plan = result.plan
+    if plan is None:
+        print(f"dmdl run: error: {args.script} has no `run` line: nothing to run", file=sys.stderr)
+        return EXIT_USAGE
+    plant = plan.plant
+    try:
+        if args.device:
+            from dmdl.io.rig import RigBackend
+
+            backend: Any = RigBackend(args.device, plant, baud=args.baud, rate_hz=plan.rate_hz, u_max=plan.u_max)
+            backend.open()
+        else:
+            backend = SimBackend(plant, plan.rate_hz, u_max=plan.u_max, noise=args.noise, seed=args.seed)
+        log = open_log(args.log, list(plant.state_names), list(plant.input_names))
+    except DmdlError as exc:
+        print(f"dmdl run: error: {exc}", file=sys.stderr)
+        if args.device and "backend" in locals():
+            backend.stop()
+        return EXIT_USAGE
+    stream = sys.stderr if args.json else sys.stdout
+    display = make_observer(stream, list(plant.state_names), plan.nominal_duration(), plan.u_max)
+    history = History() if args.plot else None
+    observer = Tee(display, history) if history else display
+    # SIGTERM stops safely too, like Ctrl-C
+    old = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        res = Executor(plan, backend, log=log, observer=observer, until=args.until,
+                       continuous=args.continuous, realtime=args.realtime).run()
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        close = getattr(display, "close", None)
+        if close:
+            close()
+    if args.plot and history is not None:
+        try:
+            from dmdl.automaton.plot import plot_run
+
+            plot_run(history, plan, args.plot, res)
+        except DmdlError as exc:
+            print(f"dmdl run: {exc}", file=sys.stderr)
+    if args.json:
+        print(json.dumps(res.to_dict(), indent=2))
+    else:
+        print(_summary_text(res, plan), file=stream)
+        if args.log:
+            print(f"  log: {args.log}", file=stream)
+        if args.plot:
+            print(f"  plot: {args.plot}", file=stream)
+    return {"completed": EXIT_OK, "faulted": EXIT_FAULT, "aborted": EXIT_INTERRUPTED}[res.status]

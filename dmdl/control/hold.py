@@ -1,0 +1,56 @@
+"""The hold: stabilise a stationary point under bounded input (Section 4.1, Chapter 6).
+
+A hold is the affine law ``u = u_eq - k (x - x*) + v`` (4.7) around the point ``x*``.  When its
+mode starts, the constant ``v`` is chosen as the one whose ellipsoid ``E(K, v)`` of the region
+of attraction is deepest at the entry state (:meth:`Region.best_v`), so the law drives the state
+to the stationary point ``x_v`` of Thm 4.1.1 without saturating (Thm 4.1.2).  For a
+hyper-cylinder region (rank ``A = n - 1``, e.g. the arm angle of the pendulums) this means the
+arm comes to rest where the swing-up left it rather than being pulled back to 0, as the thesis
+intends ("content ... as long as it drives the system to any stationary point").
+"""
+
+from __future__ import annotations
+
+__all__ = ["HoldController"]
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from dmdl.control.base import Controller
+
+
+class HoldController(Controller):
+    """``u = u_eq - k (x - x*) + v`` with angle errors wrapped; ``v`` picked at reset from ``region``.
+
+    Parameters
+    ----------
+    k : (m, n) gain of ``u = -k dx``
+    point : (n,) the held point ``x*`` in plant coordinates
+    u_eq : (m,) the feed-forward input that makes ``x*`` stationary (0 at an equilibrium)
+    angles : (n,) mask of the coordinates compared modulo 2 pi
+    region : the region of attraction (a :class:`~dmdl.control.roa.Region`), or None for ``v = 0``
+    """
+
+    def __init__(self, k: ArrayLike, point: ArrayLike, *, u_eq: ArrayLike | float = 0.0,
+                 angles: ArrayLike | None = None, region: object | None = None) -> None:
+        k = np.atleast_2d(np.asarray(k, dtype=float))
+        super().__init__(k.shape[0])
+        self.k = k
+        self.point = np.asarray(point, dtype=float)
+        self.u_eq = np.broadcast_to(np.asarray(u_eq, dtype=float), (k.shape[0],)).copy()
+        self.angles = np.zeros(self.point.shape, bool) if angles is None else np.asarray(angles, bool)
+        self.region = region
+        self.v = np.zeros(k.shape[0])
+
+    def _dx(self, x: NDArray) -> NDArray:
+        e = x - self.point
+        e[self.angles] = (e[self.angles] + np.pi) % (2 * np.pi) - np.pi
+        return e
+
+    def _reset(self, x: NDArray) -> None:
+        self.v = np.zeros(self.n_inputs)
+        if self.region is not None and self.n_inputs == 1 and bool(self.region.contains(x)):  # type: ignore[attr-defined]
+            self.v[0] = float(self.region.best_v(x))  # type: ignore[attr-defined]
+
+    def _u(self, t: float, x: NDArray) -> NDArray:
+        return self.u_eq - self.k @ self._dx(x) + self.v
