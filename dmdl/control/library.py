@@ -268,3 +268,147 @@ def design(name: str, req: DesignRequest) -> Design:
         if isinstance(exc, (ParameterError, ControlDesignError, UnknownNameError)):
             raise
         raise ControlDesignError(f"{name}: design failed: {exc}") from None
+
+
+# -- moves, turns and orbits (Sections 2.3, 4.2, 6.2-6.3) ----------------------------------
+
+
+def _scalar_bound(req: DesignRequest) -> float:
+    if req.plant.n_inputs != 1:
+        raise ParameterError(f"{req.plant.name} has {req.plant.n_inputs} inputs; this controller drives one")
+    return float(req.u_max[0])
+
+
+def _build_swingup(req: DesignRequest) -> Design:
+    from dmdl.control.swingup import SwingUpPulse
+
+    u_max = _scalar_bound(req)
+    h, delta = float(req.params["h"]), float(req.params["delta"])
+    height = u_max if req.params.get("u") is None else min(float(req.params["u"]), u_max)
+    SwingUpPulse(req.plant, height, h, delta)  # validate now: errors belong to the check
+    return Design(make=lambda: SwingUpPulse(req.plant, height, h, delta), info={"h": h, "delta": delta})
+
+
+def _build_energy(req: DesignRequest) -> Design:
+    from dmdl.control.swingup import EnergyControl
+
+    u_max = _scalar_bound(req)
+    k, delta = float(req.params["k"]), float(req.params["delta"])
+    EnergyControl(req.plant, k, u_max, delta=delta)
+    return Design(make=lambda: EnergyControl(req.plant, k, u_max, delta=delta), info={"k": k})
+
+
+def _pendulum_only(req: DesignRequest, what: str) -> None:
+    if req.plant.name != "pendulum":
+        raise ParameterError(f"{what} pulse trains turn the damped pendulum (2.5), not {req.plant.name}")
+
+
+def _train_peak(train: Controller, u_max: float, what: str) -> None:
+    t = np.linspace(0.0, train.duration or 0.0, 4001)
+    peak = float(np.max(np.abs(train.u_of_t(t))))  # type: ignore[attr-defined]
+    if peak > u_max * (1 + 1e-9):
+        raise ParameterError(f"the {what} train peaks at |u| = {peak:.4g}, above the bound {u_max:g}: "
+                             "it would be saturated and would not turn the pendulum exactly")
+
+
+def _build_dumbbell(req: DesignRequest) -> Design:
+    from dmdl.control.pulses import DumbbellTrain
+
+    _pendulum_only(req, "dumbbell")
+    kw = {k: float(v) for k, v in req.params.items() if v is not None and k in ("alpha3", "beta2", "eps")}
+    w = float(req.params["w"])
+    n = req.turns or 1
+    _train_peak(DumbbellTrain(w, n, **kw), _scalar_bound(req), "dumbbell")
+    return Design(make=lambda: DumbbellTrain(w, n, **kw), info={"w": w, "n": n})
+
+
+def _build_bean(req: DesignRequest) -> Design:
+    from dmdl.control.pulses import BeanTrain
+
+    _pendulum_only(req, "bean")
+    kw = {k: float(v) for k, v in req.params.items() if v is not None and k in ("alpha3", "beta", "eps")}
+    w1, w2 = float(req.params["w1"]), float(req.params["w2"])
+    n = req.turns or 1
+    _train_peak(BeanTrain(w1, w2, n, **kw), _scalar_bound(req), "bean")
+    return Design(make=lambda: BeanTrain(w1, w2, n, **kw), info={"w1": w1, "w2": w2, "n": n})
+
+
+def _circling_kwargs(req: DesignRequest) -> dict[str, Any]:
+    kw: dict[str, Any] = {}
+    orbit = req.params.get("orbit")
+    # the orbit's declaration carries the parameters that define it: merge them first
+    if orbit is not None:
+        for a in getattr(orbit.controller, "kwargs", ()):
+            from dmdl.parser.expr import evaluate
+
+            v = evaluate(a.value).data
+            kw[a.name.id] = v
+    for key in ("gamma", "k", "energy_ref", "energy_band"):
+        if req.params.get(key) is not None:
+            kw[key] = req.params[key]
+    return kw
+
+
+def _build_circling(req: DesignRequest) -> Design:
+    from dmdl.control.circling import CirclingController, TransitionController
+
+    if req.plant.name != "rotary_double_pendulum":
+        raise ParameterError(f"the circling law (Section 6.2) is for rotary_double_pendulum, not {req.plant.name}")
+    kw = _circling_kwargs(req)
+    params = dict(req.plant.params)
+    circ_kw = {k: (np.asarray(v, float) if k == "k" else float(v)) for k, v in kw.items()
+               if k in ("gamma", "k", "energy_ref", "energy_band")}
+    if "k" in circ_kw:
+        circ_kw["k"] = np.asarray(circ_kw["k"], float)[:4]
+
+    def circling() -> CirclingController:
+        return CirclingController(params=params, **circ_kw)
+
+    circling()
+    if req.kind == "circle":
+        return Design(make=circling, info=kw)
+    k6 = req.params.get("k6")
+    tol = float(req.params.get("upright_tol") or 0.3)
+
+    def transition() -> TransitionController:
+        return TransitionController(None if k6 is None else np.asarray(k6, float), circling(), upright_tol=tol)
+
+    transition()
+    return Design(make=transition, info=kw)
+
+
+register(ControllerSpec(
+    "swingup", frozenset({"move"}),
+    {"h": ParamSpec("time", 0.1, "pulse half-width (Lemma 4.2.1)"),
+     "delta": ParamSpec("number", 0.02, "energy band 1 - delta <= E <= 1 + delta (Thm 4.2.1)"),
+     "u": ParamSpec("number", None, "pulse height (default: the input bound)")},
+    _build_swingup, "bounded pulse swing-up: pump at bottom passes, coast, brake (Lemma 4.2.1, Thm 4.2.1)"))
+register(ControllerSpec(
+    "energy", frozenset({"move"}),
+    {"k": ParamSpec("number", 10.0, "energy gain"),
+     "delta": ParamSpec("number", 0.02, "coast when |E - 1| < delta")},
+    _build_energy, "Astrom-Furuta energy control u = sat(k (E - 1) theta2dot cos theta2)"))
+register(ControllerSpec(
+    "dumbbell", frozenset({"turn"}),
+    {"w": ParamSpec("number", 20.0, "pulse frequency w (Thm 2.3.1: large)"),
+     "alpha3": ParamSpec("number", None, "rest scale alpha3 (small)"),
+     "beta2": ParamSpec("number", None, "final rest slope beta2"),
+     "eps": ParamSpec("number", None, "strip width eps of Def. 2.3.1")},
+    _build_dumbbell, "dumbbell pulse train of Def. 2.3.1 with the parameters of Thm 2.3.1"))
+register(ControllerSpec(
+    "bean", frozenset({"turn"}),
+    {"w1": ParamSpec("number", 10.0, "slow arc frequency w1"),
+     "w2": ParamSpec("number", 100.0, "fast arc frequency w2 >> w1"),
+     "alpha3": ParamSpec("number", None, "rest scale alpha3"),
+     "beta": ParamSpec("number", None, "rest slope beta"),
+     "eps": ParamSpec("number", None, "strip width eps")},
+    _build_bean, "bean pulse train of Def. 2.3.2 (Thm 2.3.2)"))
+register(ControllerSpec(
+    "circling", frozenset({"circle", "move"}),
+    {"gamma": ParamSpec("number", None, "the top link's pump gamma (Section 6.2)"),
+     "k": ParamSpec("vector", None, "gains k1..k4 of the circling law"),
+     "k6": ParamSpec("vector", None, "transition gains k1..k6 (Section 6.3)"),
+     "energy_ref": ParamSpec("number", None, "top-link energy the orbit is regulated to (J)"),
+     "energy_band": ParamSpec("number", None, "energy band of the regulation (J)"),
+     "upright_tol": ParamSpec("angle", None, "transition: switch to circling within this of upright")},
+    _build_circling, "circling orbit of the top link (Section 6.2); as a move, the transition of Section 6.3"))
