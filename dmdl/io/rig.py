@@ -1,0 +1,568 @@
+"""The rig backend: a pendulum rig driven over the rig protocol v1 (docs/rig.md).
+
+:class:`RigBackend` is the host side of the protocol.  ``open()`` does the HELLO/INFO
+handshake and checks the rig against the script's plant; ``start()`` arms the motor and
+returns the first measured state; each ``step(u)`` sends one COMMAND and returns the state of
+the next SAMPLE, so the control loop runs on the device's clock as on the thesis's rigs
+(Sections 3.1 and 3.2: the host computes ``u`` from the last measurement and the board applies
+it until the next one).  ``stop()`` disarms, whatever happened before.
+
+The state vector is the plant's, ``(theta1, theta1_dot, theta2, theta2_dot[, theta3,
+theta3_dot])``: the board measures the motor angle and velocity itself; the link angles come
+from the raw counts of the SAMPLE minus the calibration offsets, unwrapped continuously, and
+their velocities from an alpha-beta tracker driven by the plant's predicted link accelerations
+(:mod:`dmdl.io.velocity`).
+"""
+
+from __future__ import annotations
+
+__all__ = ["RigBackend", "plant_links"]
+
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from dmdl.errors import DmdlError, LinkError, ParameterError, PlantFault, ShapeError
+from dmdl.io.protocol import (
+    ARM,
+    DISARM,
+    PROTO_VERSION,
+    Ack,
+    Arm,
+    Command,
+    Disarm,
+    Fault,
+    Hello,
+    Info,
+    Sample,
+    counts_to_angle,
+)
+from dmdl.io.transport import Transport, open_transport
+from dmdl.io.velocity import DEFAULT_BANDWIDTH_HZ, AlphaBetaVelocity
+from dmdl.plants.base import Plant
+
+HELLO_RETRY = 0.25
+"""Seconds between HELLOs while waiting for INFO (the protocol's 250 ms)."""
+
+WATCHDOG_PERIODS = 3
+"""The host watchdog: no valid SAMPLE for this many sample periods stops the run."""
+
+DISARM_ACK_WAIT = 0.2
+"""Seconds ``stop()`` waits for the ACK of its DISARM (best effort; it closes either way)."""
+
+DRAIN_LIMIT = 0.05
+"""Seconds ``start()`` spends at most reading the SAMPLEs queued since the handshake."""
+
+_TWO_PI = 2.0 * math.pi
+
+
+def plant_links(plant: Plant) -> int:
+    """The number of vertical links (raw-count channels) a plant needs on the rig.
+
+    The rig drives plants whose states are ``theta1, theta1_dot, theta2, theta2_dot[, theta3,
+    theta3_dot, ...]`` with one input (the motor acceleration): rotary_pendulum needs 1
+    channel, rotary_double_pendulum 2.  Any other plant raises ParameterError.
+    """
+    names = tuple(getattr(plant, "state_names", ()))
+    k = len(names) // 2
+    expected = tuple(f"theta{i}{suffix}" for i in range(1, k + 1) for suffix in ("", "_dot"))
+    n_inputs = len(getattr(plant, "input_names", ()))
+    if k < 2 or names != expected or n_inputs != 1:
+        raise ParameterError(
+            f"rig backend: expected a rotary plant with states theta1, theta1_dot, theta2, theta2_dot"
+            f"[, theta3, theta3_dot] and one input (rotary_pendulum, rotary_double_pendulum), "
+            f"got {getattr(plant, 'name', type(plant).__name__)!r} with states {', '.join(names) or 'none'} "
+            f"and {n_inputs} input(s)"
+        )
+    return k - 1
+
+
+def _positive(what: str, value: Any) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{what}: expected a number > 0, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise ParameterError(f"{what}: expected a finite number > 0, got {v}")
+    return v
+
+
+def _f32_floor(x: float) -> float:
+    """The largest f32 that is <= x (x > 0): what the host may send without exceeding x."""
+    f = float(np.float32(x))
+    if f > x:
+        f = float(np.nextafter(np.float32(f), np.float32(0.0)))
+    return f
+
+
+class RigBackend:
+    """A rotary pendulum rig on a serial link, speaking the rig protocol v1.
+
+    Parameters
+    ----------
+    url : the link: a device path, ``socket://host:port``, ``rfc2217://...`` or ``loop://``.
+    plant : the script's plant (rotary_pendulum or rotary_double_pendulum); fixes the number
+        of link channels the rig must have.
+    baud : the serial speed (115200 by default; 19200 carries 50 samples/s).
+    rate_hz : the script's sample rate; must equal INFO's ``sample_rate_hz``.
+    u_max : the script's input bound (rad/s^2); must not exceed INFO's ``u_max``.  Every COMMAND
+        is saturated to it.
+    offsets : the calibration offsets (rad) subtracted from the link angles, one per channel
+        (default 0: the encoder's zero is the upright position).
+    hello_timeout : how long ``open()`` keeps sending HELLO (every 250 ms) before giving up.
+    velocity_bandwidth_hz : the bandwidth of the link-velocity tracker.
+    use_model : drive the tracker with the plant's predicted link accelerations (default), which
+        removes its lag as far as the model is right; False for a constant-velocity tracker.
+
+    Attributes
+    ----------
+    info : the rig's INFO, after ``open()``.
+    t_last_sample_received : ``time.monotonic()`` when the last SAMPLE's frame came in.
+    last_sample : the last SAMPLE.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        plant: Plant | str,
+        *,
+        baud: int = 115200,
+        rate_hz: float,
+        u_max: float,
+        offsets: Sequence[float] | None = None,
+        hello_timeout: float = 5.0,
+        velocity_bandwidth_hz: float = DEFAULT_BANDWIDTH_HZ,
+        use_model: bool = True,
+    ) -> None:
+        if isinstance(plant, str):
+            from dmdl.plants import load
+
+            plant = load(plant)
+        self.url = url
+        self.plant = plant
+        self.channels = plant_links(plant)
+        self.baud = baud
+        self.rate_hz = _positive("rig rate_hz", rate_hz)
+        self.period = 1.0 / self.rate_hz
+        self.u_max = _positive("rig u_max", u_max)
+        self._u_send_max = _f32_floor(self.u_max)
+        self.hello_timeout = _positive("rig hello_timeout", hello_timeout)
+        if offsets is None:
+            off = np.zeros(self.channels)
+        else:
+            off = np.asarray(offsets, dtype=float).reshape(-1)
+            if off.shape != (self.channels,):
+                raise ShapeError(
+                    f"rig offsets: expected {self.channels} value(s), one per link channel, got shape {np.shape(offsets)}"
+                )
+            if not np.all(np.isfinite(off)):
+                raise ParameterError(f"rig offsets: expected finite angles (rad), got {off.tolist()}")
+        self.offsets = off
+        self._estimator = AlphaBetaVelocity(self.channels, velocity_bandwidth_hz)
+        self.use_model = bool(use_model)
+        self._u_held = 0.0  # the input the motor follows: 0 until the first COMMAND
+
+        self.info: Info | None = None
+        self.last_sample: Sample | None = None
+        self.t_last_sample_received: float = math.nan
+        self._transport: Transport | None = None
+        self._running = False
+        self._stopped = False
+        self._hellos = 0
+        self._reset_tracking()
+        self._reset_stats()
+
+    # -- the run ---------------------------------------------------------------------------
+
+    def open(self) -> Info:
+        """Handshake: send HELLO every 250 ms until INFO comes (a board reset on open is waited
+        out), then check INFO against the script.
+
+        Raises
+        ------
+        LinkError
+            If the port cannot be opened, no INFO comes within ``hello_timeout``, or the rig
+            speaks another protocol version.
+        ParameterError
+            If the rig does not fit the script: channels, sample rate or ``u_max``.
+        """
+        if self._transport is not None and self.info is not None:
+            return self.info
+        self._stopped = False
+        self._transport = open_transport(self.url, self.baud)
+        try:
+            info = self._handshake()
+            self._check_info(info)
+        except BaseException:
+            self.stop()
+            raise
+        self.info = info
+        return info
+
+    def start(self) -> tuple[float, NDArray[np.float64]]:
+        """Arm (ARM, wait for its ACK), wait for the first armed SAMPLE; return its device
+        time (s) and the state vector.  Opens the link first if needed."""
+        if self._running:
+            raise PlantFault("rig: start() called while running; stop() first")
+        if self.info is None or self._transport is None:
+            self.open()
+        assert self._transport is not None
+        tr = self._transport
+        try:
+            # Samples stream since HELLO; feed the queued ones to the tracker (it starts warm)
+            # and count the link's statistics from here on.
+            drain_end = time.monotonic() + DRAIN_LIMIT
+            while time.monotonic() < drain_end and (r := tr.recv(0.0)) is not None:
+                if isinstance(r.msg, Sample):
+                    self._ingest(r.msg, r.t)
+            self._reset_stats()
+            tr.send(Arm())
+            ack_timeout = max(0.5, 10 * self.period)
+            deadline = time.monotonic() + ack_timeout
+            acked = False
+            while True:
+                remaining = deadline - time.monotonic()
+                r = tr.recv(max(0.0, remaining))
+                if r is None:
+                    if remaining <= 0:
+                        what = "an armed SAMPLE" if acked else "the ACK of ARM"
+                        raise PlantFault(
+                            f"rig {self._name()}: no {what} within {ack_timeout * 1e3:.0f} ms after ARM"
+                        )
+                    continue
+                msg = r.msg
+                if isinstance(msg, Fault):
+                    raise PlantFault(f"rig {self._name()} reported {msg.describe()} while arming")
+                if isinstance(msg, Ack) and msg.acked == ARM:
+                    acked = True
+                elif isinstance(msg, Sample):
+                    self._ingest(msg, r.t)
+                    if acked:
+                        if not msg.armed:
+                            raise PlantFault(
+                                f"rig {self._name()}: first SAMPLE after ACK(ARM) is not armed (status 0x{msg.status:02x})"
+                            )
+                        self._running = True
+                        self.samples += 1
+                        return self._state()
+        except LinkError as e:
+            self._fail(f"link lost during ARM ({e})", e)
+        except PlantFault:
+            self._disarm_quietly()
+            raise
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def step(self, u: ArrayLike | float) -> tuple[float, NDArray[np.float64]]:
+        """Send one COMMAND with ``u`` saturated to ``u_max``, then wait for the next SAMPLE;
+        return its device time (s) and the state vector.
+
+        Raises
+        ------
+        PlantFault
+            (after sending DISARM) when no valid SAMPLE comes within 3 sample periods of the
+            last one, when the device sends FAULT or stops being armed, or when the link is lost.
+        """
+        if not self._running or self._transport is None:
+            raise PlantFault("rig: step() before start() (or after a stop or a fault)")
+        try:
+            arr = np.asarray(u, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            arr = np.empty(0)
+        if arr.shape != (1,):
+            self._disarm_quietly()
+            raise ShapeError(f"rig input: expected one value (the motor acceleration), got shape {np.shape(u)}")
+        value = float(arr[0])
+        if not math.isfinite(value):
+            self._disarm_quietly()
+            raise PlantFault(f"rig {self._name()}: the controller produced a non-finite input u = {value}; disarmed")
+        value = min(max(value, -self._u_send_max), self._u_send_max)
+        tr = self._transport
+        try:
+            t_cmd = time.monotonic()
+            tr.send(Command(value))
+            self._u_held = value
+            self.commands_sent += 1
+            self._latencies.append(t_cmd - self.t_last_sample_received)
+            return self._wait_sample()
+        except LinkError as e:
+            self._fail(f"link lost ({e})", e)
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def stop(self) -> None:
+        """Send DISARM (best effort, even if the link is down), wait briefly for its ACK, close.
+
+        Idempotent and never raises: it runs in ``finally`` blocks and on Ctrl-C.
+        """
+        tr = self._transport
+        self._running = False
+        if tr is None or self._stopped:
+            return
+        self._stopped = True
+        try:
+            if not tr.closed:
+                tr.send(Disarm())
+                self.disarm_sent += 1
+                deadline = time.monotonic() + DISARM_ACK_WAIT
+                while (remaining := deadline - time.monotonic()) > 0:
+                    r = tr.recv_until(remaining, Ack)
+                    if r is None:
+                        break
+                    if isinstance(r.msg, Ack) and r.msg.acked == DISARM:
+                        self.disarm_acked = True
+                        break
+        except Exception:  # noqa: BLE001 - stop() must never raise: it runs while unwinding
+            pass
+        finally:
+            try:
+                self._last_tr_stats = tr.stats()
+            except Exception:  # noqa: BLE001
+                pass
+            tr.close()
+            self._transport = None
+            self.info = None
+            self._reset_tracking()
+
+    close = stop
+
+    def __enter__(self) -> RigBackend:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        return self._running
+
+    # -- statistics ------------------------------------------------------------------------
+
+    def link_stats(self) -> dict[str, Any]:
+        """Link statistics since ``start()``.
+
+        ``latency_ms`` (median, p99, max from SAMPLE received to COMMAND sent), ``sample_gaps``
+        (intervals between received SAMPLEs longer than 1.5 periods) and ``max_gap_ms``,
+        ``crc_errors``, ``cobs_errors``, ``length_errors``, ``protocol_errors`` (bad frames from
+        the device), ``dropped_frames`` (gaps in the device's sequence numbers),
+        ``commands_sent``, ``samples``, ``late_samples`` (samples the host was too slow for:
+        skipped, the latest one used), ``clamped`` (SAMPLEs saying the device clamped the last
+        COMMAND), ``hellos``, ``disarm_acked``.
+        """
+        lat = np.asarray(self._latencies, dtype=float) * 1e3
+        lat = lat[np.isfinite(lat)]
+        if lat.size:
+            latency = {
+                "median": float(np.median(lat)),
+                "p99": float(np.percentile(lat, 99)),
+                "max": float(lat.max()),
+            }
+        else:
+            latency = {"median": math.nan, "p99": math.nan, "max": math.nan}
+        tr_stats = self._transport.stats() if self._transport is not None else dict(self._last_tr_stats)
+        base = self._tr_base
+        return {
+            "latency_ms": latency,
+            "sample_gaps": self.sample_gaps,
+            "max_gap_ms": self.max_gap * 1e3,
+            "crc_errors": tr_stats.get("crc_errors", 0) - base.get("crc_errors", 0),
+            "cobs_errors": tr_stats.get("cobs_errors", 0) - base.get("cobs_errors", 0),
+            "length_errors": tr_stats.get("length_errors", 0) - base.get("length_errors", 0),
+            "protocol_errors": tr_stats.get("protocol_errors", 0) - base.get("protocol_errors", 0),
+            "dropped_frames": tr_stats.get("rx_dropped", 0) - base.get("rx_dropped", 0),
+            "commands_sent": self.commands_sent,
+            "samples": self.samples,
+            "late_samples": self.late_samples,
+            "clamped": self.clamped,
+            "hellos": self._hellos,
+            "disarm_acked": self.disarm_acked,
+        }
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _name(self) -> str:
+        name = self.info.name if self.info is not None and self.info.name else ""
+        return f"{name!r} on {self.url}" if name else self.url
+
+    def _handshake(self) -> Info:
+        assert self._transport is not None
+        tr = self._transport
+        deadline = time.monotonic() + self.hello_timeout
+        self._hellos = 0
+        while True:
+            tr.send(Hello())
+            self._hellos += 1
+            wait = min(HELLO_RETRY, max(0.0, deadline - time.monotonic()))
+            r = tr.recv_until(wait, Info)
+            if r is not None:
+                assert isinstance(r.msg, Info)
+                # The board may have reset: its sequence numbers start afresh here.
+                tr.reset_rx_seq()
+                return r.msg
+            if time.monotonic() >= deadline:
+                raise LinkError(
+                    f"no INFO from {self.url} within {self.hello_timeout:g} s ({self._hellos} HELLOs sent at "
+                    f"{self.baud} baud): is the board powered, running rig protocol v1 firmware, at this baud rate?"
+                )
+
+    def _check_info(self, info: Info) -> None:
+        who = f"rig {info.name!r}" if info.name else f"rig on {self.url}"
+        if info.proto != PROTO_VERSION:
+            raise LinkError(f"{who} speaks protocol version {info.proto}; this host speaks version {PROTO_VERSION}")
+        if not 1 <= info.adc_bits <= 16:
+            raise LinkError(f"{who}: INFO adc_bits expected 1 to 16 (raw counts are u16), got {info.adc_bits}")
+        problems = []
+        if info.channels != self.channels:
+            links = ", ".join(f"theta{i + 2}" for i in range(self.channels))
+            problems.append(
+                f"it has {info.channels} link channel(s), the plant {self.plant.name!r} needs {self.channels} ({links})"
+            )
+        if abs(info.sample_rate_hz - self.rate_hz) > 1e-9 * self.rate_hz:
+            problems.append(f"it samples at {info.sample_rate_hz} Hz, the script runs at {self.rate_hz:g} Hz")
+        # INFO's u_max is an f32: allow its rounding, never more.
+        if not self.u_max <= float(info.u_max) * (1.0 + 2.0**-23):
+            problems.append(f"the script's u_max {self.u_max:g} exceeds the rig's u_max {info.u_max:g}")
+        wd = info.watchdog_ms or 100
+        if wd * 1e-3 <= self.period:
+            problems.append(
+                f"its watchdog ({wd} ms) is not longer than the sample period ({self.period * 1e3:g} ms)"
+            )
+        if problems:
+            raise ParameterError(f"{who} does not fit the script: " + "; ".join(problems) + " (not armed)")
+
+    def _wait_sample(self) -> tuple[float, NDArray[np.float64]]:
+        assert self._transport is not None
+        tr = self._transport
+        deadline = self.t_last_sample_received + WATCHDOG_PERIODS * self.period
+        got = False
+        while True:
+            remaining = deadline - time.monotonic()
+            if got and tr.pending() == 0:
+                break
+            r = tr.recv(0.0 if got else max(0.0, remaining))
+            if r is None:
+                if got:
+                    break
+                if time.monotonic() >= deadline:
+                    self._fail(
+                        f"host watchdog: no valid SAMPLE for {WATCHDOG_PERIODS} sample periods "
+                        f"({WATCHDOG_PERIODS * self.period * 1e3:.0f} ms) from {self._name()}; disarmed"
+                    )
+                continue
+            msg = r.msg
+            if isinstance(msg, Sample):
+                if got:
+                    self.late_samples += 1  # the host fell behind: use the newest measurement
+                got = True
+                self._ingest(msg, r.t)
+                if not msg.armed:
+                    self._fail(
+                        f"rig {self._name()} disarmed itself (SAMPLE status 0x{msg.status:02x}"
+                        f"{', watchdog tripped' if msg.watchdog_tripped else ''})"
+                    )
+                if msg.clamped:
+                    self.clamped += 1
+            elif isinstance(msg, Fault):
+                self._fail(f"rig {self._name()} reported {msg.describe()}")
+            elif isinstance(msg, Info):
+                self._fail(f"rig {self._name()} sent INFO while running: the board reset?")
+            # ACKs and echoed host frames are of no interest here.
+        self.samples += 1
+        return self._state()
+
+    def _ingest(self, s: Sample, t_rx: float) -> None:
+        if len(s.counts) != self.channels:
+            raise PlantFault(
+                f"rig {self._name()}: SAMPLE with {len(s.counts)} count(s), INFO announced {self.channels}"
+            )
+        # Device time: u32 microseconds, unwrapped across its 71.6-minute wrap.
+        if self._t_us_prev is not None and s.device_time_us < self._t_us_prev - (1 << 31):
+            self._t_wraps += 1
+        self._t_us_prev = s.device_time_us
+        t = (self._t_wraps * (1 << 32) + s.device_time_us) * 1e-6
+        bits = self.info.adc_bits if self.info is not None else 16
+        raw = np.array([counts_to_angle(c, bits) for c in s.counts]) - self.offsets
+        if self._angles is None:
+            # First sample: [0, 2 pi), so a rig at rest hanging down (pi) is far from the cut.
+            angles = np.mod(raw, _TWO_PI)
+        else:
+            step = np.mod(raw - self._raw_prev + math.pi, _TWO_PI) - math.pi
+            angles = self._angles + step
+        self._raw_prev = raw
+        self._angles = angles
+        self._estimator.update(angles, t, self._model_acc(t - self._t_last))
+        if math.isfinite(self.t_last_sample_received) and self._running:
+            gap = t_rx - self.t_last_sample_received
+            self.max_gap = max(self.max_gap, gap)
+            if gap > 1.5 * self.period:
+                self.sample_gaps += 1
+        self.t_last_sample_received = t_rx
+        self.last_sample = s
+        self._t_last = t
+
+    def _model_acc(self, dt: float) -> NDArray[np.float64] | None:
+        """The links' accelerations by the plant's model over the step of ``dt`` s since the
+        last state, with the input held since: evaluated at the step's midpoint (an explicit
+        midpoint step from the last estimate), for the observer of :mod:`dmdl.io.velocity`.
+        None before the first state or when the model gives no finite answer."""
+        if self._angles is None or self.last_sample is None or not self.use_model or not dt > 0:
+            return None
+        _, x = self._state()
+        u = [self._u_held]
+        try:
+            mid = x + 0.5 * dt * np.asarray(self.plant.f(x, u), dtype=float)
+            acc = np.asarray(self.plant.f(mid, u), dtype=float)[3::2]
+        except (DmdlError, ValueError, ArithmeticError):
+            return None
+        return acc if acc.shape == (self.channels,) and np.all(np.isfinite(acc)) else None
+
+    def _state(self) -> tuple[float, NDArray[np.float64]]:
+        s = self.last_sample
+        assert s is not None and self._angles is not None
+        x = np.empty(2 * (self.channels + 1))
+        x[0] = s.motor_angle
+        x[1] = s.motor_velocity
+        x[2::2] = self._angles
+        x[3::2] = self._estimator.velocity
+        return self._t_last, x
+
+    def _fail(self, why: str, cause: BaseException | None = None) -> None:
+        self._disarm_quietly()
+        raise PlantFault(why) from cause
+
+    def _disarm_quietly(self) -> None:
+        """DISARM now (best effort), keep the port for stop() to close; the run is over."""
+        self._running = False
+        self._u_held = 0.0  # disarmed: the board holds the motor, COMMANDs are ignored
+        tr = self._transport
+        if tr is None or tr.closed:
+            return
+        try:
+            tr.send(Disarm())
+            self.disarm_sent += 1
+        except Exception:  # noqa: BLE001 - the link may be gone; stop() will try again
+            pass
+
+    def _reset_tracking(self) -> None:
+        self._u_held = 0.0
+        self._angles: NDArray[np.float64] | None = None
+        self._raw_prev: NDArray[np.float64] | None = None
+        self._t_us_prev: int | None = None
+        self._t_wraps = 0
+        self._t_last = math.nan
+        self._estimator = AlphaBetaVelocity(self.channels, self._estimator.bandwidth_hz)
+
+    def _reset_stats(self) -> None:
+        self._latencies: list[float] = []
+        self.sample_gaps = 0
+        self.max_gap = 0.0
+        self.commands_sent = 0
+        self.samples = 0
+        self.late_samples = 0
+        self.clamped = 0
+        self.disarm_sent = 0
+        self.disarm_acked = False
+        self._tr_base = self._transport.stats() if self._transport is not None else {}
+        self._last_tr_stats = dict(self._tr_base)

@@ -1,0 +1,236 @@
+"""Byte transports for the rig protocol v1, over pyserial's URL handlers.
+
+:func:`open_transport` accepts what ``serial.serial_for_url`` accepts: a device path
+(``/dev/ttyACM0``, ``COM3``), ``loop://`` (a loopback, for tests), ``socket://host:port``
+(a raw TCP byte stream: an emulator or a serial-to-network bridge) and ``rfc2217://host:port``
+(a Telnet COM-port server).  The :class:`Transport` it returns sends messages with the
+host-to-device sequence number and reads decoded messages with a timeout; every error of the
+port becomes a :class:`~dmdl.errors.LinkError` saying what happened.
+"""
+
+from __future__ import annotations
+
+__all__ = ["Transport", "Received", "open_transport", "URL_FORMATS", "DEFAULT_POLL"]
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import serial
+
+from dmdl.errors import LinkError, ParameterError
+from dmdl.io.framing import FrameDecoder
+from dmdl.io.protocol import Message, ProtocolError, SeqCounter, decode, encode, seq_gap
+
+URL_FORMATS = (
+    "a device path (/dev/ttyUSB0, /dev/ttyACM0, COM3)",
+    "loop:// (loopback)",
+    "socket://host:port (raw TCP)",
+    "rfc2217://host:port (Telnet COM port)",
+)
+
+DEFAULT_POLL = 0.005
+"""Seconds one blocking read of the port waits at most; :meth:`Transport.recv` loops on it."""
+
+_SCHEMES = ("loop", "socket", "rfc2217", "spy", "hwgrep", "alt", "cp2110")
+
+
+@dataclass(frozen=True)
+class Received:
+    """A decoded message, its sequence number and when its frame was completed (time.monotonic)."""
+
+    seq: int
+    msg: Message
+    t: float
+
+
+class Transport:
+    """A framed message link on an open pyserial port.
+
+    Parameters
+    ----------
+    port : an open ``serial.SerialBase`` (from ``serial.serial_for_url``); its ``timeout``
+        bounds one blocking read.
+    url : for messages.
+
+    Attributes
+    ----------
+    decoder : the :class:`~dmdl.io.framing.FrameDecoder` with its error counters
+    protocol_errors : frames with a good CRC that are not v1 messages (dropped)
+    rx_dropped : device frames missing by sequence number (gaps in the device's seq)
+    frames_sent : frames written
+    """
+
+    def __init__(self, port: Any, url: str = "") -> None:
+        self.port = port
+        self.url = url or str(getattr(port, "portstr", "") or "")
+        self.decoder = FrameDecoder()
+        self.seq = SeqCounter()
+        self.protocol_errors = 0
+        self.rx_dropped = 0
+        self.frames_sent = 0
+        self._last_rx_seq: int | None = None
+        self._queue: deque[Received] = deque()
+        self._wlock = threading.Lock()
+        self._closed = False
+
+    # -- sending ---------------------------------------------------------------------------
+
+    def send(self, msg: Message) -> int:
+        """Write ``msg`` with the next host sequence number; return that number.
+
+        Raises :class:`~dmdl.errors.LinkError` if the port is closed or the write fails.
+        """
+        with self._wlock:
+            if self._closed:
+                raise LinkError(f"link {self.url}: cannot send {type(msg).__name__}, the port is closed")
+            seq = self.seq.peek
+            frame = encode(msg, seq)
+            try:
+                self.port.write(frame)
+            except (serial.SerialException, OSError, ValueError, TypeError) as e:
+                # pyserial raises TypeError/ValueError on some backends when the port went away
+                raise LinkError(f"link lost on {self.url}: write failed ({e})") from e
+            self.seq.next()
+            self.frames_sent += 1
+            return seq
+
+    # -- receiving -------------------------------------------------------------------------
+
+    def recv(self, timeout: float | None) -> Received | None:
+        """The next decoded device message, waiting at most ``timeout`` seconds (None: the
+        port's poll once); None if nothing came in time.
+
+        Bad frames are dropped (counted in :attr:`decoder`); frames that are not v1 messages
+        are dropped and counted in :attr:`protocol_errors`.  Raises
+        :class:`~dmdl.errors.LinkError` on a hang-up.
+        """
+        if self._queue:
+            return self._queue.popleft()
+        deadline = None if timeout is None else time.monotonic() + max(0.0, float(timeout))
+        while True:
+            self._read_some()
+            if self._queue:
+                return self._queue.popleft()
+            if deadline is None or time.monotonic() >= deadline:
+                return None
+
+    def recv_until(self, timeout: float, *types: type) -> Received | None:
+        """The next message of one of ``types`` within ``timeout`` s; other messages are kept
+        for later :meth:`recv` calls, in order."""
+        deadline = time.monotonic() + timeout
+        kept: list[Received] = []
+        try:
+            while True:
+                r = self.recv(max(0.0, deadline - time.monotonic()))
+                if r is None:
+                    return None
+                if isinstance(r.msg, types):
+                    return r
+                kept.append(r)
+        finally:
+            self._queue.extendleft(reversed(kept))
+
+    def pending(self) -> int:
+        """Decoded messages waiting in the queue."""
+        return len(self._queue)
+
+    def reset_rx_seq(self) -> None:
+        """Forget the last device sequence number (a board that reset starts again at 0)."""
+        self._last_rx_seq = None
+
+    def flush_input(self) -> None:
+        """Drop decoded messages still queued and bytes of a partial frame."""
+        self._queue.clear()
+        self.decoder.reset()
+
+    def _read_some(self) -> None:
+        if self._closed:
+            raise LinkError(f"link lost on {self.url}: the port is closed")
+        try:
+            data = self.port.read(1)
+            if data:
+                waiting = self.port.in_waiting
+                if waiting:
+                    data += self.port.read(waiting)
+        except (serial.SerialException, OSError, ValueError, TypeError, AttributeError) as e:
+            raise LinkError(f"link lost on {self.url}: read failed ({e})") from e
+        if not data:
+            return
+        now = time.monotonic()
+        for body in self.decoder.feed(data):
+            try:
+                seq, msg = decode(body)
+            except ProtocolError:
+                self.protocol_errors += 1
+                continue
+            if self._last_rx_seq is not None:
+                self.rx_dropped += seq_gap(self._last_rx_seq, seq)
+            self._last_rx_seq = seq
+            self._queue.append(Received(seq, msg, now))
+
+    # -- life ------------------------------------------------------------------------------
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Close the port (idempotent, never raises)."""
+        with self._wlock:
+            if self._closed:
+                return
+            self._closed = True
+        try:
+            self.port.close()
+        except Exception:  # noqa: BLE001 - closing a dead port must not mask the real error
+            pass
+
+    def stats(self) -> dict[str, int]:
+        """Frame counters of both directions."""
+        return {
+            **self.decoder.stats(),
+            "protocol_errors": self.protocol_errors,
+            "rx_dropped": self.rx_dropped,
+            "frames_sent": self.frames_sent,
+        }
+
+    def __enter__(self) -> Transport:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_transport(url: str, baud: int = 115200, timeout: float = DEFAULT_POLL) -> Transport:
+    """Open ``url`` (see :data:`URL_FORMATS`) at ``baud`` (8N1) and wrap it in a :class:`Transport`.
+
+    ``timeout`` is the longest one blocking read waits (the granularity of
+    :meth:`Transport.recv`); it does not limit how long ``recv`` may wait.
+
+    Raises
+    ------
+    LinkError
+        For an unknown URL scheme (naming the formats expected) or a port that cannot be opened.
+    ParameterError
+        For a baud rate or timeout that is not positive.
+    """
+    if not isinstance(url, str) or not url:
+        raise LinkError(f"rig URL: expected one of {'; '.join(URL_FORMATS)}, got {url!r}")
+    if isinstance(baud, bool) or not isinstance(baud, int) or baud <= 0:
+        raise ParameterError(f"baud: expected a positive integer (115200, 19200...), got {baud!r}")
+    if not (isinstance(timeout, (int, float)) and timeout > 0):
+        raise ParameterError(f"transport timeout: expected a positive number of seconds, got {timeout!r}")
+    scheme, sep, _ = url.partition("://")
+    if sep and scheme.lower() not in _SCHEMES:
+        raise LinkError(f"rig URL {url!r}: unknown scheme {scheme!r}; expected {'; '.join(URL_FORMATS)}")
+    try:
+        port = serial.serial_for_url(url, baudrate=baud, timeout=timeout, write_timeout=1.0)
+    except ValueError as e:
+        # pyserial: "invalid URL, protocol 'x' not known" or a malformed host:port
+        raise LinkError(f"rig URL {url!r}: {e}; expected {'; '.join(URL_FORMATS)}") from e
+    except (serial.SerialException, OSError) as e:
+        raise LinkError(f"cannot open rig link {url!r}: {e}") from e
+    return Transport(port, url)
