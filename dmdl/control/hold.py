@@ -49,8 +49,25 @@ class HoldController(Controller):
 
     def _reset(self, x: NDArray) -> None:
         self.v = np.zeros(self.n_inputs)
-        if self.region is not None and self.n_inputs == 1 and bool(self.region.contains(x)):  # type: ignore[attr-defined]
-            self.v[0] = float(self.region.best_v(x))  # type: ignore[attr-defined]
+        r = self.region
+        if r is None or self.n_inputs != 1 or not bool(r.contains(x)):  # type: ignore[attr-defined]
+            return
+        st = r.stationary  # type: ignore[attr-defined]
+        if st is not None and st.kind == "line":
+            # every x_v on Ker A is an equilibrium (u_v = 0): rest wherever the entry state leads
+            self.v[0] = float(r.best_v(x))  # type: ignore[attr-defined]
+        elif r.guard_margin(np.array(x, dtype=float)) >= 0 and self._in_origin_ellipsoid(x):  # type: ignore[attr-defined]
+            # inside E(K, 0): the plain law reaches the point itself, with no standing input
+            pass
+        else:
+            # elsewhere in L the affine law of Thm 4.1.2 keeps the input unsaturated, at the
+            # price of the standing input u_v at x_v
+            self.v[0] = float(r.best_v(x))  # type: ignore[attr-defined]
+
+    def _in_origin_ellipsoid(self, x: NDArray) -> bool:
+        r = self.region
+        dx = self._dx(np.array(x, dtype=float))
+        return float(dx @ r.K @ dx) <= float(r.alpha0)  # type: ignore[attr-defined]
 
     def _u(self, t: float, x: NDArray) -> NDArray:
         return self.u_eq - self.k @ self._dx(x) + self.v

@@ -397,8 +397,10 @@ class Region:
         and single-ellipsoid cases this is the closed form on preallocated data, several times
         faster than the batched path; a segment falls back to :meth:`margin`.
         """
-        if self.empty or (self.stationary is not None and self.stationary.kind != "line"):
+        if self.empty:
             return float(self.margin(x, normalized=True))
+        if self.stationary is not None and self.stationary.kind != "line":
+            return self._segment_guard_margin(x)
         fast = self.__dict__.get("_fast")
         if fast is None:
             if self.stationary is not None:
@@ -414,6 +416,46 @@ class Region:
         dx = x - c
         dx[ang] = (dx[ang] + math.pi) % (2.0 * math.pi) - math.pi
         m = r0 - math.sqrt(max(float(dx @ M @ dx), 0.0))
+        if self.limit is not None:
+            m = min(m, float(np.min(self._box_scale * (self.limit - np.abs(dx)))))
+        return m / r0
+
+    def _segment_guard_margin(self, x: NDArray) -> float:
+        """The segment's margin in closed form at one state.
+
+        The maximand ``f(v) = s (u_eff - |c v|) - sqrt(q(v))`` with ``q(v) = ||dx - w v||_K^2``
+        is concave, so its maximum is at the kink ``v = 0``, an end of ``V``, or a root of
+        ``f'(v) = 0``; squaring ``gamma v - beta = -/+ s|c| sqrt(q)`` gives one quadratic for both
+        half-lines.  Agrees with :meth:`margin` (which searches) to rounding.
+        """
+        st = self.stationary
+        assert st is not None
+        fast = self.__dict__.get("_fast_seg")
+        if fast is None:
+            Kw = self.K @ st.w
+            fast = (Kw, float(st.w @ Kw), 1.0 / math.sqrt(self._kkk[0]), float(self.u_eff[0]), abs(st.c),
+                    st.v_max, self.angles.copy(), self.center.copy(), math.sqrt(self.alpha0))
+            self._fast_seg = fast
+        Kw, gamma, s, ueff, ac, vmax, ang, c0, r0 = fast
+        dx = x - c0
+        dx[ang] = (dx[ang] + math.pi) % (2.0 * math.pi) - math.pi
+        a = float(dx @ self.K @ dx)
+        beta = float(dx @ Kw)
+
+        def f(v: float) -> float:
+            return s * (ueff - ac * abs(v)) - math.sqrt(max(a - 2.0 * beta * v + gamma * v * v, 0.0))
+
+        S = (s * ac) ** 2
+        cands = [0.0, vmax, -vmax]
+        qa, qb, qc = (gamma - S) * gamma, -2.0 * beta * (gamma - S), beta * beta - S * a
+        if abs(qa) > 1e-300:
+            disc = qb * qb - 4.0 * qa * qc
+            if disc >= 0.0:
+                r = math.sqrt(disc)
+                cands += [(-qb + r) / (2.0 * qa), (-qb - r) / (2.0 * qa)]
+        elif abs(qb) > 1e-300:
+            cands.append(-qc / qb)
+        m = max(f(v) for v in cands if -vmax <= v <= vmax)
         if self.limit is not None:
             m = min(m, float(np.min(self._box_scale * (self.limit - np.abs(dx)))))
         return m / r0
