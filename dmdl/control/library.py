@@ -171,7 +171,18 @@ def _build_fla(req: DesignRequest) -> Design:
         k, _S, _E = lqr(A_star, B, _Q(req), _R(req))
     else:
         k = _given_gain(req, k)
-    return _hold_design(req, np.atleast_2d(k), _lyapunov_for(A_star, B, np.atleast_2d(k)), A=A_star, B=B)
+    k = np.atleast_2d(k)
+    # The approximation designs the gain; the model's own linearisation decides whether the
+    # hold holds.  SPEC section 10: the printed up-up k is stable on A* but not on A.
+    if np.max(np.linalg.eigvals(A - B @ k).real) >= 0:
+        worst = max(np.linalg.eigvals(A - B @ k), key=lambda z: z.real)
+        raise ControlDesignError(
+            f"the gain designed on the feedback linear approximation A* does not stabilise the model's "
+            f"linearisation at the point (a closed-loop pole at {worst.real:.3g}{worst.imag:+.3g}j); "
+            "try eps = 1 (the unweighted projection of Cor. 5.3.1) or other weights")
+    design = _hold_design(req, k, _lyapunov_for(A, B, k), A=A, B=B)
+    design.info["A_star"] = A_star
+    return design
 
 
 def _build_min_gain(req: DesignRequest) -> Design:
@@ -179,6 +190,8 @@ def _build_min_gain(req: DesignRequest) -> Design:
 
     A, B, _ = _linearization(req)
     sigma = float(req.params["sigma"])
+    if not sigma < 0:
+        raise ParameterError(f"sigma: expected a decay rate < 0, got {sigma:g}")
     k = np.atleast_2d(min_gain(A, B[:, 0], sigma))
     return _hold_design(req, k, _lyapunov_for(A, B, k), A=A, B=B)
 
@@ -226,7 +239,7 @@ register(ControllerSpec(
     "fla", frozenset({"hold"}),
     {"k": ParamSpec("vector", None, "gain of u = -k dx on the approximation (default: LQR on A*)"),
      "W": ParamSpec("matrix", None, "weight of (5.47) (default diag(eps, eps, 1, ...))"),
-     "eps": ParamSpec("number", 1e-3, "the small weight of theta1, theta1_dot in W"),
+     "eps": ParamSpec("number", 1e-3, "the weight of theta1, theta1_dot in W (1: unweighted, Cor. 5.3.1)"),
      "Q": ParamSpec("matrix", None, "LQR state weight when k is not given"),
      "R": ParamSpec("matrix", None, "LQR input weight when k is not given")},
     _build_fla, "feedback linear approximation A* = (I - bb'W/(b'Wb)) A (5.47), then linear feedback"))
