@@ -1,0 +1,431 @@
+"""Swing-up of the single pendulum (Section 4.2): the pulse sequence of Thm 4.2.1 and energy control.
+
+Both laws act on the energy of the vertical link,
+
+    E = (1/2) theta2dot^2 + cos theta2                                   (4.35), corrected
+
+(the printed (4.35) drops the square; SPEC section 11), which is 1 upright at rest and -1
+hanging at rest, and is conserved under ``u = 0`` once ``theta1dot = 0``.
+
+* Cart pendulum (3.19)/(4.33), already normalised: ``dE/dt = u theta2dot cos theta2`` (4.36).
+* Rotary pendulum (3.16), corrected: time is normalised by the link's natural frequency
+  ``w0 = sqrt(m2l2 g / I2)``, so ``E = (1/2) (theta2dot / w0)^2 + cos theta2`` is again 1 at the
+  top and -1 at the bottom, and ``dE/dt = -(b / w0^2) u theta2dot cos theta2
+  + (theta2dot / w0^2) (1/2) sin(2 theta2) theta1dot^2`` with ``b = m2l2 L1 / I2``: the input
+  couples with ``-cos theta2``, the opposite sign to the cart's.
+
+The sign of the coupling is not hard-coded per plant: it is read off the linearisation at the
+bottom, ``B[3] = db4`` at ``down`` (cart: ``cos(pi) = -1``; rotary: ``-b cos(pi) = +b``), so that
+``dE/dt = -sign(b4_down) |.| u theta2dot cos theta2`` for both.
+"""
+
+from __future__ import annotations
+
+__all__ = ["link_energy", "SwingUpPulse", "EnergyControl", "SWING_UP_PLANTS"]
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from dmdl.control.base import Controller
+from dmdl.errors import ParameterError, ShapeError, UnknownNameError
+from dmdl.plants.base import Plant, wrap_angle
+
+#: the plants whose vertical link has the energy of (4.35)
+SWING_UP_PLANTS: tuple[str, ...] = ("cart_pendulum", "rotary_pendulum")
+
+# Indices of (theta1, theta1dot, theta2, theta2dot) in both plants.
+_TH1D, _TH2, _TH2D = 1, 2, 3
+
+
+def _check_plant(plant: object) -> Plant:
+    if not isinstance(plant, Plant):
+        raise ParameterError(f"swing-up: expected a Plant (dmdl.plants.load(...)), got {type(plant).__name__}")
+    if plant.name not in SWING_UP_PLANTS:
+        raise UnknownNameError("plant for swing-up (single vertical link)", plant.name, SWING_UP_PLANTS)
+    return plant
+
+
+def _natural_frequency_sq(plant: Plant) -> float:
+    """``w0^2`` of the time normalisation: 1 for the (already normalised) cart, ``m2l2 g / I2`` for the rotary."""
+    if plant.name == "cart_pendulum":
+        return 1.0
+    p = plant.params
+    w0sq = p["m2l2"] * p["g"] / p["I2"]
+    if not w0sq > 0:
+        raise ParameterError(
+            f"swing-up of {plant.name}: expected m2l2 g / I2 > 0 (a link that hangs down), got {w0sq}"
+        )
+    return float(w0sq)
+
+
+def link_energy(plant: Plant) -> Callable[[ArrayLike], NDArray[np.float64] | float]:
+    """The normalised energy ``E(x)`` of the vertical link, (4.35) with its square restored.
+
+    ``E = (1/2) (theta2dot / w0)^2 + cos theta2`` with ``w0 = 1`` for ``cart_pendulum`` and
+    ``w0^2 = m2l2 g / I2`` for ``rotary_pendulum`` (time scaled by ``w0``), so that ``E = 1``
+    upright at rest and ``E = -1`` hanging at rest for both.
+
+    Returns
+    -------
+    energy : callable
+        ``energy(x)`` for ``x`` of shape ``(4,)`` (returns a float) or ``(N, 4)`` (returns ``(N,)``).
+
+    Raises
+    ------
+    UnknownNameError
+        for a plant without a single vertical link of this kind.
+    ParameterError
+        for a rotary pendulum whose parameters give ``m2l2 g / I2 <= 0``.
+    """
+    plant = _check_plant(plant)
+    inv_w0sq = 1.0 / _natural_frequency_sq(plant)
+
+    def energy(x: ArrayLike) -> NDArray[np.float64] | float:
+        xa = np.asarray(x, dtype=float)
+        if xa.shape[-1:] != (4,) or xa.ndim not in (1, 2):
+            raise ShapeError(f"link energy of {plant.name}: expected x of shape (4,) or (N, 4), got {xa.shape}")
+        e = 0.5 * inv_w0sq * xa[..., _TH2D] ** 2 + np.cos(xa[..., _TH2])
+        return float(e) if xa.ndim == 1 else e
+
+    energy.__doc__ = f"Normalised link energy (4.35) of {plant.name}: 1 up at rest, -1 down at rest."
+    return energy
+
+
+def _coupling_sign(plant: Plant) -> float:
+    """``sign(b4)`` at the bottom: -1 for the cart (``cos pi``), +1 for the rotary (``-b cos pi``)."""
+    _, B = plant.linearize("down")
+    b4 = float(B[_TH2D, 0])
+    if b4 == 0.0:
+        raise ParameterError(
+            f"swing-up of {plant.name}: the input does not reach the vertical link at the bottom (b4 = 0)"
+        )
+    return math.copysign(1.0, b4)
+
+
+def _positive(name: str, value: object) -> float:
+    try:
+        v = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name}: expected a real number > 0, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise ParameterError(f"{name}: expected a finite number > 0, got {v}")
+    return v
+
+
+def _check_delta(delta: object) -> float:
+    d = _positive("delta", delta)
+    if d >= 1.0:
+        raise ParameterError(f"delta: expected 0 < delta < 1 (the band 1 - delta <= E <= 1 + delta), got {d}")
+    return d
+
+
+def _check_state(name: str, x: NDArray) -> NDArray:
+    if x.shape != (4,):
+        raise ShapeError(f"{name}: expected x of shape (4,), got {x.shape}")
+    if not np.all(np.isfinite(x)):
+        raise ParameterError(f"{name}: expected a finite state, got {x.tolist()}")
+    return x
+
+
+class SwingUpPulse(Controller):
+    """The bounded pulse swing-up of Lemma 4.2.1 and Thm 4.2.1, sampled.
+
+    At each pass of the link through the bottom (``theta2`` crossing ``pi``) with velocity ``d``,
+    the law applies ``u = s u_max`` for ``h`` and then ``-s u_max`` for the same time, with
+    ``s = sign(d) sign(b4_down)`` (the first half accelerates the link along its motion): for the
+    cart (``b4_down = cos pi = -1``) and ``d > 0`` this is the ``-1`` then ``+1`` of Lemma 4.2.1;
+    the rotary pendulum, which couples with ``-cos theta2`` (``b4_down = +b``), gets the opposite
+    signs.  Each pair adds ``h^3 d (d^2 + 1) + O(h^4)`` to ``E`` in normalised
+    units (Lemma 4.2.1) and returns ``theta1dot`` to where it was.
+
+    Phases (Thm 4.2.1):
+
+    * ``pump`` while ``E < 1 - delta`` (Case 1); from rest exactly at the bottom no crossing
+      occurs, so a pair is applied at once (the kick of Remark 4.2.1, gain ``h^4 / 2``);
+    * ``coast`` (``u = 0``) while ``1 - delta <= E <= 1 + delta``: energy is conserved and the
+      link flows to the top, where the stabilising mode takes over (its guard is the executor's);
+    * ``brake`` while ``E > 1 + delta`` (Case 2): the flipped pair at bottom passes removes energy.
+
+    Sampling: the executor calls the law once per control sample.  A pulse half lasts from the
+    sample that starts it to the first sample at least ``h`` later, and the second half lasts
+    exactly as long as the first did (timed on the samples), so that ``theta1dot`` returns to
+    its value before the pair even when ``h`` is a few sample periods.  A pair in progress always
+    completes, whatever the energy does meanwhile.
+
+    Half-width: far from the band every pair has the half-width ``h``; near it, the half-width
+    is the one whose Lemma 4.2.1 prediction ``kappa h^3 d (d^2 + 1)`` (normalised units, pulse
+    height ``kappa = |b4_down| u_max / w0^2``) lands ``E`` at 1, rounded to the nearest whole
+    sample (at least one).  This is Thm 4.2.1's "by reducing h"; without it a pair of the full
+    ``h`` jumps over a narrow band and the sequence alternates between pump and brake.
+
+    Departures from the printed thesis (see ``departures``): Case 2 brakes at bottom passes only,
+    and the half-width shrinks as above.
+
+    Parameters
+    ----------
+    plant : Plant
+        ``cart_pendulum`` or ``rotary_pendulum``.
+    u_max : float, optional
+        Pulse height; defaults to the plant's bound.
+    h : float
+        Pulse half-width in seconds of plant time (normalised time for the cart).
+    delta : float
+        Half-width of the target energy band around ``E = 1``, ``0 < delta < 1``.
+    """
+
+    phases = ("pump", "coast", "brake")
+    departures: tuple[str, ...] = (
+        "Case 2 brakes at bottom passes only: at a top pass the pair's gain is h^3 d (d^2 - 1) + O(h^4) "
+        "(derived like Lemma 4.2.1), whose sign changes at d = 1, so 'the same flipped control' at the "
+        "top would add energy for slow passes",
+        "near the band the half-width is chosen from Lemma 4.2.1's prediction to land E at 1, and a "
+        "pair that still jumps over the whole band halves the cap h from then on ('by reducing h', "
+        "Thm 4.2.1), so the sequence cannot alternate between pump and brake forever",
+    )
+
+    def __init__(self, plant: Plant, u_max: float | None = None, h: float = 0.1, delta: float = 0.02) -> None:
+        super().__init__(1)
+        self.plant = _check_plant(plant)
+        self.u_max = _positive("u_max", plant.u_max[0] if u_max is None else u_max)
+        self.h = _positive("h", h)
+        self.delta = _check_delta(delta)
+        self.energy = link_energy(plant)
+        self._sigma = _coupling_sign(plant)
+        self._w0 = math.sqrt(_natural_frequency_sq(plant))
+        _, B = plant.linearize("down")
+        # The pulse height in normalised units: theta2'' = sin theta2 - kappa s (time w0 t).
+        self._kappa = abs(float(B[_TH2D, 0])) * self.u_max / self._w0**2
+        self._clear()
+
+    # -- state ---------------------------------------------------------------------------
+
+    def _clear(self) -> None:
+        self._h_eff = self.h
+        self._prev_phi: float | None = None  # wrapped theta2 - pi at the previous sample
+        self._pulse_sign = 0.0  # sign of the first half of the pair in progress, 0 if none
+        self._width = self.h  # half-width of the pair in progress
+        self._t_prev: float | None = None
+        self._dt = 0.0  # the last sample period seen (0 until two samples have come)
+        self._t_start = 0.0
+        self._t_switch: float | None = None
+        self._e_before = 0.0
+        self.pulses = 0  #: pairs applied since reset (for logs and tests)
+
+    def _reset(self, x: NDArray) -> None:
+        self._clear()
+        _check_state("SwingUpPulse", x)
+        self._update_phase(float(self.energy(x)))
+
+    # -- law -----------------------------------------------------------------------------
+
+    def _band_phase(self, e: float) -> tuple[str, str]:
+        lo, hi = 1.0 - self.delta, 1.0 + self.delta
+        if e < lo:
+            return "pump", f"E = {e:.3f} < 1 - delta = {lo:.3f}"
+        if e > hi:
+            return "brake", f"E = {e:.3f} > 1 + delta = {hi:.3f}"
+        return "coast", f"E = {e:.3f} in [1 - delta, 1 + delta] = [{lo:.3f}, {hi:.3f}]"
+
+    def _update_phase(self, e: float) -> None:
+        phase, reason = self._band_phase(e)
+        if phase != self.phase or not self.phase_reason:
+            self.phase, self.phase_reason = phase, reason
+
+    def _pulse_value(self, t: float) -> float | None:
+        """The input of the pair in progress at time ``t``, or None once it has ended."""
+        tol = 1e-9 * max(1.0, abs(t))
+        if self._t_switch is None:
+            # The first half ends on the sample nearest to its width (at least one sample): rounding
+            # up instead would make short pairs up to (1 + 1/2)^3 times too strong.
+            if t <= self._t_start or t - self._t_start < self._width - 0.5 * self._dt - tol:
+                return self._pulse_sign * self.u_max
+            self._t_switch = t  # the first half ends on this sample; the second lasts as long
+        if t - self._t_switch < (self._t_switch - self._t_start) - tol:
+            return -self._pulse_sign * self.u_max
+        return None
+
+    def _half_width(self, e: float, d: float) -> float:
+        """The half-width for a pair at a bottom pass with velocity ``d`` and energy ``e``.
+
+        Lemma 4.2.1 in normalised units (time ``w0 t``, velocity ``d / w0``, height ``kappa``):
+        a pair changes the energy by ``kappa h^3 d (d^2 + 1) + O(h^4)``.  The half-width is the
+        one whose predicted change takes ``E`` to the centre of the band, capped at the current
+        ``h``: far from the band this is ``h`` itself, near it the last pairs shrink (Thm 4.2.1:
+        "by reducing h") so that they land in the band rather than jump over it.
+        """
+        dn = abs(d) / self._w0
+        rate = self._kappa * dn * (dn * dn + 1.0)
+        if rate <= 0.0:
+            return self._h_eff
+        return min(self._h_eff, (abs(1.0 - e) / rate) ** (1.0 / 3.0) / self._w0)
+
+    def _start_pulse(self, t: float, sign: float, e: float, width: float | None = None) -> float:
+        self._pulse_sign = sign
+        self._width = self._h_eff if width is None else width
+        self._t_start = t
+        self._t_switch = None
+        self._e_before = e
+        self.pulses += 1
+        return sign * self.u_max
+
+    def _end_pulse(self, e: float) -> None:
+        lo, hi = 1.0 - self.delta, 1.0 + self.delta
+        if (self._e_before < lo and e > hi) or (self._e_before > hi and e < lo):
+            self._h_eff *= 0.5
+        self._pulse_sign = 0.0
+
+    def _u(self, t: float, x: NDArray) -> NDArray:
+        _check_state("SwingUpPulse", x)
+        if self._t_prev is not None and t > self._t_prev:
+            self._dt = t - self._t_prev  # the sample period, as the executor runs it
+        self._t_prev = t
+        phi = float(wrap_angle(x[_TH2] - np.pi))  # 0 at the bottom
+        prev, self._prev_phi = self._prev_phi, phi
+        if self._pulse_sign:
+            u = self._pulse_value(t)
+            if u is not None:
+                return np.array([u])
+            e = float(self.energy(x))
+            self._end_pulse(e)
+        else:
+            e = float(self.energy(x))
+        self._update_phase(e)
+        if self.phase == "coast":
+            return np.zeros(1)
+        d = float(x[_TH2D])
+        # A bottom pass: phi changes sign between samples without going round the top.
+        crossed = prev is not None and (prev * phi < 0.0 or (phi == 0.0 and prev != 0.0)) and abs(phi - prev) < np.pi
+        # Lemma 4.2.1: the first half accelerates the link along its motion (pump) or against it (brake).
+        along = self._sigma * (1.0 if d >= 0.0 else -1.0)
+        if crossed:
+            sign = along if self.phase == "pump" else -along
+            return np.array([self._start_pulse(t, sign, e, self._half_width(e, d))])
+        if self.phase == "pump" and e + 1.0 <= 1e-12:
+            # At rest at the bottom nothing crosses: kick (Remark 4.2.1, either sign gains h^4/2).
+            return np.array([self._start_pulse(t, along, e)])
+        return np.zeros(1)
+
+
+class EnergyControl(Controller):
+    """Astrom-Furuta energy control ``u = sat(k s (E - E0) theta2dot cos theta2)`` (Section 4.2).
+
+    With the coupling of (4.36), ``dE/dt = c u theta2dot cos theta2`` where ``c = 1`` for the cart
+    and ``c = -b / w0^2 < 0`` for the rotary pendulum (plant time; ``theta1dot = 0``), the sign
+    ``s = -sign(c) = sign(b4_down)`` (-1 for the cart, +1 for the rotary) gives
+    ``dE/dt = -k |c| (E - E0) (theta2dot cos theta2)^2 <= 0`` times ``(E - E0)``: the energy error
+    never grows while unsaturated, and saturation keeps the sign.  ``E`` is the normalised link
+    energy of :func:`link_energy`; ``theta2dot`` is in plant units.
+
+    Phases: ``pump`` while ``|E - E0| >= delta``, ``coast`` (``u = 0``) once ``|E - E0| < delta``.
+    Hanging exactly at rest is an equilibrium of the law (``theta2dot = 0``), so there a single
+    pulse pair of half-width ``kick`` is applied first, as the pulse law does (Remark 4.2.1).
+
+    Unlike the pulse pairs, the law leaves ``theta1dot != 0``: the arm drifts while coasting
+    and, on the rotary model, its ``theta1dot^2`` term keeps moving ``E``.  The optional ``arm``
+    term (a departure, off by default) subtracts ``k_theta1 theta1 + k_theta1dot theta1dot``
+    while pumping, which brings the arm nearly to rest by the time the coast starts; with it the
+    coast reaches the catch region of an LQR at the top (see tests/test_swingup.py).
+
+    Parameters
+    ----------
+    plant : Plant
+        ``cart_pendulum`` or ``rotary_pendulum``.
+    k : float
+        Gain (> 0); large values make the law bang-bang, the fastest pumping under the bound.
+    u_max : float, optional
+        Saturation; defaults to the plant's bound.
+    E0 : float
+        Target energy; 1 is the upright position.
+    delta : float
+        Coast once ``|E - E0| < delta``.
+    kick : float
+        Half-width (s) of the pulse pair that starts the motion from rest at the bottom.
+    arm : (float, float)
+        ``(k_theta1, k_theta1dot) >= 0``, the weak arm term used while pumping; ``(0, 0)`` is the
+        plain Astrom-Furuta law.
+    """
+
+    phases = ("pump", "coast")
+    departures: tuple[str, ...] = (
+        "optional arm term -k_theta1 theta1 - k_theta1dot theta1dot added while pumping (off by default)",
+        "from rest exactly at the bottom a kick pair of half-width `kick` starts the motion",
+    )
+
+    def __init__(
+        self,
+        plant: Plant,
+        k: float = 10.0,
+        u_max: float | None = None,
+        E0: float = 1.0,
+        delta: float = 0.02,
+        kick: float = 0.05,
+        arm: tuple[float, float] = (0.0, 0.0),
+    ) -> None:
+        super().__init__(1)
+        self.plant = _check_plant(plant)
+        self.k = _positive("k", k)
+        self.u_max = _positive("u_max", plant.u_max[0] if u_max is None else u_max)
+        try:
+            self.E0 = float(E0)
+        except (TypeError, ValueError):
+            raise ParameterError(f"E0: expected a real number, got {E0!r}") from None
+        if not math.isfinite(self.E0) or self.E0 < -1.0:
+            raise ParameterError(f"E0: expected a finite energy >= -1 (the bottom), got {self.E0}")
+        self.delta = _positive("delta", delta)
+        self.kick = _positive("kick", kick)
+        try:
+            kp, kd = (float(a) for a in arm)
+        except (TypeError, ValueError):
+            raise ParameterError(f"arm: expected two gains (k_theta1, k_theta1dot), got {arm!r}") from None
+        if not (math.isfinite(kp) and math.isfinite(kd)) or kp < 0 or kd < 0:
+            raise ParameterError(f"arm: expected finite gains >= 0, got {(kp, kd)}")
+        self.arm = (kp, kd)
+        self.energy = link_energy(plant)
+        self._sigma = _coupling_sign(plant)
+        self._kick_start: float | None = None
+        self._kick_switch: float | None = None
+
+    def _reset(self, x: NDArray) -> None:
+        _check_state("EnergyControl", x)
+        self._kick_start = self._kick_switch = None
+        self._update_phase(float(self.energy(x)))
+
+    def _update_phase(self, e: float) -> None:
+        if abs(e - self.E0) < self.delta:
+            phase, reason = "coast", f"|E - E0| = {abs(e - self.E0):.3f} < delta = {self.delta:.3f}"
+        else:
+            phase, reason = "pump", f"|E - E0| = {abs(e - self.E0):.3f} >= delta = {self.delta:.3f}"
+        if phase != self.phase or not self.phase_reason:
+            self.phase, self.phase_reason = phase, reason
+
+    def _kick_value(self, t: float) -> float | None:
+        assert self._kick_start is not None
+        tol = 1e-9 * max(1.0, abs(t))
+        if self._kick_switch is None:
+            if t - self._kick_start < self.kick - tol:
+                return self.u_max
+            self._kick_switch = t
+        if t - self._kick_switch < (self._kick_switch - self._kick_start) - tol:
+            return -self.u_max
+        return None
+
+    def _u(self, t: float, x: NDArray) -> NDArray:
+        _check_state("EnergyControl", x)
+        if self._kick_start is not None:
+            u = self._kick_value(t)
+            if u is not None:
+                return np.array([u])
+        e = float(self.energy(x))
+        self._update_phase(e)
+        if self.phase == "coast":
+            return np.zeros(1)
+        if self._kick_start is None and e + 1.0 <= 1e-12:
+            self._kick_start, self._kick_switch = t, None
+            return np.array([self.u_max])
+        v = self._sigma * self.k * (e - self.E0) * x[_TH2D] * math.cos(x[_TH2])
+        # The arm term (a departure, off by default): keeps theta1 from drifting while pumping.
+        v -= self.arm[0] * float(wrap_angle(x[0])) + self.arm[1] * x[_TH1D]
+        return np.array([min(self.u_max, max(-self.u_max, v))])
