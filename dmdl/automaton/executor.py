@@ -131,7 +131,8 @@ class Executor:
         self.log = log
         self.observer = observer or Observer()
         self.until = until
-        self.continuous = continuous and backend.can_locate
+        self.can_locate = bool(getattr(backend, "can_locate", False))
+        self.continuous = continuous and self.can_locate
         self.realtime = realtime
         self.max_jumps_per_instant = max_jumps_per_instant
         self.max_jumps_per_second = max_jumps_per_second
@@ -141,6 +142,7 @@ class Executor:
         self._jump_times: deque[float] = deque()
         self.max_abs_u = 0.0
         self.samples = 0
+        self._t0 = 0.0
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -181,13 +183,14 @@ class Executor:
 
     def _locate(self, guard: Guard, act: _Active, t0: float, t1: float, u: NDArray) -> float | None:
         """The time in (t0, t1] at which ``guard``'s value reaches 0, on the dense output."""
-        if not (self.backend.can_locate and guard.locatable):
+        if not (self.can_locate and guard.locatable):
             return None
         try:
             dense = self.backend.dense()  # type: ignore[attr-defined]
+            off = self._t0  # backend clock minus run clock
 
             def g(t: float) -> float:
-                return guard.value(GuardContext(t - act.t_start, dense(t), u))
+                return guard.value(GuardContext(t - act.t_start, dense(t + off), u))
 
             g0, g1 = g(t0), g(t1)
             if not (g0 < 0.0 <= g1):
@@ -220,7 +223,10 @@ class Executor:
         t_prev: float | None = None
         wall0 = time.monotonic()
         try:
-            t, x = self.backend.start(plan.x0.copy())
+            t_dev, x = self.backend.start(plan.x0.copy())
+            # a rig's clock starts wherever the board's does: run time counts from its first sample
+            t0 = self._t0 = float(t_dev)
+            t = 0.0
             act = self._begin(0, t, x, u)
             while True:
                 if not np.all(np.isfinite(x)):
@@ -249,8 +255,8 @@ class Executor:
                         t_loc = self._locate(guard, act, t_prev, t, u)
                     if t_loc is not None and self.continuous and t_loc < t - 1e-12:
                         t = t_loc
-                        x = self.backend.dense()(t)  # type: ignore[attr-defined]
-                        self.backend.rewind(t, x)  # type: ignore[attr-defined]
+                        x = self.backend.dense()(t + t0)  # type: ignore[attr-defined]
+                        self.backend.rewind(t + t0, x)  # type: ignore[attr-defined]
                     src = act.mode
                     self._close_atom(t, why)
                     nxt = act.index + 1
@@ -289,7 +295,8 @@ class Executor:
                     if lag > 0:
                         time.sleep(lag)
                 t_prev = t
-                t, x = self.backend.step(u)
+                t_dev, x = self.backend.step(u)
+                t = float(t_dev) - t0
         except _Fault as f:
             status = "faulted"
             fault = self._fault_record(f.kind, f.message, t, act, f.info.get("state", x), f.info.get("guard"))
@@ -321,7 +328,7 @@ class Executor:
             u_max=float(plan.u_max[0]) if plan.u_max.size == 1 else plan.u_max.tolist(),
             fault=fault,
             samples=self.samples,
-            link=self.backend.link_stats(),
+            link=self.backend.link_stats() if hasattr(self.backend, "link_stats") else None,
         )
 
     def _close_atom(self, t: float, why: str) -> None:

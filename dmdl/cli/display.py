@@ -30,7 +30,7 @@ class LiveObserver(Observer):
     """A rich Live panel: progress over the script's duration, atom and mode, key states, u."""
 
     def __init__(self, stream: TextIO, state_names: list[str], total: float | None, u_max: NDArray,
-                 refresh_hz: float = 12.0):
+                 refresh_hz: float = 12.0, link: Any = None):
         from rich.console import Console
         from rich.live import Live
 
@@ -41,6 +41,7 @@ class LiveObserver(Observer):
         self.period = 1.0 / refresh_hz
         self._last = 0.0
         self._events: list[str] = []
+        self.link = link
         self.live = Live(console=self.console, refresh_per_second=refresh_hz, transient=False)
         self.live.start()
 
@@ -62,6 +63,13 @@ class LiveObserver(Observer):
         colour = "red" if frac >= 0.999 else "yellow" if frac > 0.8 else "green"
         tab.add_row("u", f"[{colour}]" + "  ".join(f"{v:+8.3f}" for v in u) + "[/]"
                     + f"   (|u| <= {'/'.join(f'{b:g}' for b in self.u_max)})")
+        if self.link is not None:
+            lk = self.link() or {}
+            lat = lk.get("latency_ms") or {}
+            med, p99 = lat.get("median"), lat.get("p99")
+            tab.add_row("link", f"latency median {med if med is None else round(med, 3)} ms, p99 "
+                        f"{p99 if p99 is None else round(p99, 3)} ms; gaps {lk.get('sample_gaps')}, "
+                        f"crc errors {lk.get('crc_errors')}, dropped {lk.get('dropped_frames')}")
         for e in self._events[-4:]:
             tab.add_row("", f"[dim]{e}[/]")
         return tab
@@ -80,12 +88,12 @@ class LiveObserver(Observer):
 
 
 def make_observer(stream: TextIO | None, state_names: list[str], total: float | None,
-                  u_max: NDArray) -> Observer:
+                  u_max: NDArray, link: Any = None) -> Observer:
     """A live display on a terminal, plain transition lines otherwise, nothing for None."""
     if stream is None:
         return Observer()
     if stream.isatty():
-        return LiveObserver(stream, state_names, total, u_max)
+        return LiveObserver(stream, state_names, total, u_max, link=link)
     return PlainObserver(stream)
 
 

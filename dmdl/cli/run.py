@@ -69,8 +69,11 @@ def _summary_text(res: Any, plan: Any) -> str:
     lines.append(f"  max |u| = {res.max_abs_u:.4g} (bound {res.u_max})")
     if res.link:
         lk = res.link
-        lines.append(f"  link: latency median {lk.get('latency_median_ms')} ms, p99 {lk.get('latency_p99_ms')} ms, "
-                     f"crc errors {lk.get('crc_errors')}, dropped frames {lk.get('dropped_frames')}")
+        lat = lk.get("latency_ms") or {}
+        fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+        lines.append(f"  link: SAMPLE-to-COMMAND latency median {fmt(lat.get('median'))} ms, p99 {fmt(lat.get('p99'))} ms, "
+                     f"max {fmt(lat.get('max'))} ms; sample gaps {lk.get('sample_gaps')}, crc errors "
+                     f"{lk.get('crc_errors')}, dropped frames {lk.get('dropped_frames')}")
     if res.fault:
         f = res.fault
         lines.append(f"  FAULT [{f['kind']}] at t = {f['t']:.3f} s in mode {f['mode']}: {f['message']}")
@@ -110,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
         if args.device:
             from dmdl.io.rig import RigBackend
 
-            backend: Any = RigBackend(args.device, plant, baud=args.baud, rate_hz=plan.rate_hz, u_max=plan.u_max)
+            backend: Any = RigBackend(args.device, plant, baud=args.baud, rate_hz=plan.rate_hz,
+                                      u_max=float(plan.u_max[0]))
             backend.open()
         else:
             backend = SimBackend(plant, plan.rate_hz, u_max=plan.u_max, noise=args.noise, seed=args.seed)
@@ -121,7 +125,8 @@ def run(args: argparse.Namespace) -> int:
             backend.stop()
         return EXIT_USAGE
     stream = sys.stderr if args.json else sys.stdout
-    display = make_observer(stream, list(plant.state_names), plan.nominal_duration(), plan.u_max)
+    display = make_observer(stream, list(plant.state_names), plan.nominal_duration(), plan.u_max,
+                            link=getattr(backend, "link_stats", None) if args.device else None)
     history = History() if args.plot else None
     observer = Tee(display, history) if history else display
     # SIGTERM stops safely too, like Ctrl-C

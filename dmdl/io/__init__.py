@@ -1,1 +1,10 @@
-"""Serial rig I/O: COBS framing, CRC, the protocol v1 codec, transports, logs."""
+"""Serial rig I/O: COBS framing, CRC, the protocol v1 codec, transports, the rig backend, logs,
+and the rig emulator (the device side, for tests without hardware)."""
+
+from __future__ import annotations
+
+__all__ = ["RigBackend", "open_transport", "RunLog", "open_log"]
+
+from dmdl.io.log import RunLog, open_log
+from dmdl.io.rig import RigBackend
+from dmdl.io.transport import open_transport

@@ -203,9 +203,13 @@ class RigBackend:
         self.info = info
         return info
 
-    def start(self) -> tuple[float, NDArray[np.float64]]:
+    def start(self, x0: NDArray[np.float64] | None = None) -> tuple[float, NDArray[np.float64]]:
         """Arm (ARM, wait for its ACK), wait for the first armed SAMPLE; return its device
-        time (s) and the state vector.  Opens the link first if needed."""
+        time (s) and the state vector.  Opens the link first if needed.
+
+        ``x0`` is the script's intended start; the rig's own measurement is what counts (the
+        executor's checks start from it), so it is not used here.
+        """
         if self._running:
             raise PlantFault("rig: start() called while running; stop() first")
         if self.info is None or self._transport is None:
