@@ -1,0 +1,43 @@
+"""Shared helpers: run the real CLI as a user would."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = ROOT / "scripts"
+
+
+def dmdl(*args: str, timeout: float = 300, check: bool = False, **kw) -> subprocess.CompletedProcess:
+    """``python -m dmdl ARGS`` with output captured (never on a terminal: plain output)."""
+    env = dict(os.environ)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    proc = subprocess.run([sys.executable, "-m", "dmdl", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=kw.pop("cwd", ROOT), env=env, **kw)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"dmdl {' '.join(args)} exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def run_json(script: str, tmp_path: Path, *extra: str) -> tuple[dict, list[dict[str, str]], subprocess.CompletedProcess]:
+    log = tmp_path / f"{Path(script).stem}.csv"
+    proc = dmdl("run", str(SCRIPTS / script), "--json", "--log", str(log), *extra)
+    assert proc.stdout.strip(), proc.stderr
+    return json.loads(proc.stdout), read_csv(log), proc
+
+
+@pytest.fixture
+def scripts_dir() -> Path:
+    return SCRIPTS
