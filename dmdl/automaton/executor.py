@@ -101,6 +101,7 @@ class _Active:
     t_start: float
     phase: str
     inv_entered: bool = False
+    idle: bool = False  # live mode: the string's last hold, kept running between fragments
 
     @property
     def mode(self) -> str:
@@ -124,6 +125,7 @@ class Executor:
         realtime: bool = False,
         max_jumps_per_instant: int = 16,
         max_jumps_per_second: float = 100.0,
+        live: bool = False,
     ) -> None:
         self.plan = plan
         self.backend = backend
@@ -143,6 +145,11 @@ class Executor:
         self.max_abs_u = 0.0
         self.samples = 0
         self._t0 = 0.0
+        self.live = live  # the REPL: the run does not end with the string (see sample())
+        self.t, self.x = 0.0, plan.x0.copy()
+        self.u = np.zeros(self.plant.n_inputs)
+        self.act: _Active | None = None
+        self.t_prev: float | None = None
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -213,117 +220,174 @@ class Executor:
 
     # -- the run ---------------------------------------------------------------------------
 
-    def run(self) -> RunResult:
-        plan, plant = self.plan, self.plant
-        dt = plan.dt
-        u = np.zeros(plant.n_inputs)
-        status, fault = "completed", None
-        act: _Active | None = None
-        t, x = 0.0, plan.x0.copy()
-        t_prev: float | None = None
-        wall0 = time.monotonic()
-        try:
-            t_dev, x = self.backend.start(plan.x0.copy())
-            # a rig's clock starts wherever the board's does: run time counts from its first sample
-            t0 = self._t0 = float(t_dev)
-            t = 0.0
-            act = self._begin(0, t, x, u)
-            while True:
-                if not np.all(np.isfinite(x)):
-                    raise _Fault("non-finite", "the state is not finite", mode=act.mode, state=x)
-                ctx = self._ctx(act, t, x, u)
-                if act.invariant is not None:
-                    inside = act.invariant.value(ctx) >= 0
-                    if inside:
-                        act.inv_entered = True
-                    elif act.inv_entered and act.plan.on_exit == "fault":
-                        raise _Fault("left-region", f"left {act.invariant.description} during hold "
-                                     f"'{act.plan.name}'", guard=act.invariant.description, mode=act.mode, state=x)
-                if self.until is not None and t >= self.until - 1e-9:
-                    self._close_atom(t, f"--until {self.until:g} s")
-                    break
-                if plan.duration is not None and t >= plan.duration - 1e-9:
-                    self._close_atom(t, f"run for {plan.duration:g} s")
-                    break
-                # every transition that fires at this sample (bounded: Zeno is a fault)
-                jumps_here = 0
-                finished = False
-                while (reason := self._end_reason(act, t, x, u)) is not None:
-                    why, guard = reason
-                    t_loc = None
-                    if guard is not None and t_prev is not None and jumps_here == 0:
-                        t_loc = self._locate(guard, act, t_prev, t, u)
-                    if t_loc is not None and self.continuous and t_loc < t - 1e-12:
-                        t = t_loc
-                        x = self.backend.dense()(t + t0)  # type: ignore[attr-defined]
-                        self.backend.rewind(t + t0, x)  # type: ignore[attr-defined]
-                    src = act.mode
+    def start(self) -> None:
+        """Take the first sample and begin the first atom (if the string has one)."""
+        plan = self.plan
+        self.u = np.zeros(self.plant.n_inputs)
+        self.t, self.x = 0.0, plan.x0.copy()
+        self.t_prev: float | None = None
+        self.act: _Active | None = None
+        self._wall0 = time.monotonic()
+        t_dev, x = self.backend.start(plan.x0.copy())
+        # a rig's clock starts wherever the board's does: run time counts from its first sample
+        self._t0 = float(t_dev)
+        self.t, self.x = 0.0, np.asarray(x, dtype=float)
+        if plan.atoms:
+            self.act = self._begin(0, self.t, self.x, self.u)
+
+    def append(self, atoms: list[AtomPlan]) -> None:
+        """Extend the string while it runs (the live REPL); the next sample may start them."""
+        self.plan.atoms.extend(atoms)
+        if self.act is None or self.act.idle:
+            nxt = len(self.plan.atoms) - len(atoms)
+            src = self.act.mode if self.act is not None else "safe"
+            if self.act is not None:
+                self._close_atom(self.t, "next fragment")
+            self.act = self._begin(nxt, self.t, self.x, self.u)
+            self._jump(self.t, src, self.act.mode, "next fragment", self.x)
+
+    def sample(self) -> bool:
+        """Process the sample at ``(t, x)`` and step the backend; False when the run has ended.
+
+        Raises the executor's internal fault (caught by :meth:`run`), ``PlantFault`` from the
+        backend, or ``KeyboardInterrupt``.
+        """
+        plan = self.plan
+        t, x, u, act = self.t, self.x, self.u, self.act
+        t0 = self._t0
+        if not np.all(np.isfinite(x)):
+            raise _Fault("non-finite", "the state is not finite", mode=act.mode if act else None, state=x)
+        if act is not None and not act.idle:
+            ctx = self._ctx(act, t, x, u)
+            if act.invariant is not None:
+                inside = act.invariant.value(ctx) >= 0
+                if inside:
+                    act.inv_entered = True
+                elif act.inv_entered and act.plan.on_exit == "fault":
+                    raise _Fault("left-region", f"left {act.invariant.description} during hold "
+                                 f"'{act.plan.name}'", guard=act.invariant.description, mode=act.mode, state=x)
+        if not self.live:
+            if self.until is not None and t >= self.until - 1e-9:
+                self._close_atom(t, f"--until {self.until:g} s")
+                return False
+            if plan.duration is not None and t >= plan.duration - 1e-9:
+                self._close_atom(t, f"run for {plan.duration:g} s")
+                return False
+        # every transition that fires at this sample (bounded: Zeno is a fault)
+        jumps_here = 0
+        while act is not None and not act.idle and (reason := self._end_reason(act, t, x, u)) is not None:
+            why, guard = reason
+            t_loc = None
+            if guard is not None and self.t_prev is not None and jumps_here == 0:
+                t_loc = self._locate(guard, act, self.t_prev, t, u)
+            if t_loc is not None and self.continuous and t_loc < t - 1e-12:
+                t = t_loc
+                x = self.backend.dense()(t + t0)  # type: ignore[attr-defined]
+                self.backend.rewind(t + t0, x)  # type: ignore[attr-defined]
+                self.t, self.x = t, x
+            src = act.mode
+            nxt = act.index + 1
+            if nxt >= len(plan.atoms):
+                if self.live:
+                    # the string is exhausted: a hold keeps holding; anything else hands the
+                    # plant to its safe behaviour (u = 0 in simulation, DISARM on a rig)
                     self._close_atom(t, why)
-                    nxt = act.index + 1
-                    if nxt >= len(plan.atoms):
-                        if plan.duration is None:
-                            self._jump(t, src, "end", why, x, t_loc)
-                            finished = True
-                            break
-                        # the run has time left but no atom: the string's last atom keeps running
-                        raise _Fault("no-atom", f"atom '{act.plan.name}' ended at t = {t:.3f} s, before the "
-                                     f"run's {plan.duration:g} s, and no atom follows", mode=src, state=x)
-                    act = self._begin(nxt, t, x, u)
-                    self._jump(t, src, act.mode, why, x, t_loc)
-                    jumps_here += 1
-                    if jumps_here > self.max_jumps_per_instant:
-                        raise _Fault("zeno", f"{jumps_here} transitions at t = {t:.4f} s without time passing "
-                                     f"(last guard '{why}')", guard=why, mode=act.mode, state=x)
-                if finished:
+                    if act.plan.kind == "hold":
+                        act.idle = True
+                        self._jump(t, src, f"{act.plan.name} (holding)", why, x, t_loc)
+                    else:
+                        self._jump(t, src, "safe", why, x, t_loc)
+                        act = self.act = None
+                        safe = getattr(self.backend, "safe_stop", None)
+                        if safe is not None:
+                            safe()
                     break
-                u_raw = act.controller(t, x)
-                if act.controller.phase != act.phase:
-                    src = act.mode
-                    act.phase = act.controller.phase
-                    self._jump(t, src, act.mode, act.controller.phase_reason or f"phase {act.phase}", x)
-                if not np.all(np.isfinite(u_raw)):
-                    raise _Fault("non-finite-input", f"controller of '{act.plan.name}' returned {u_raw.tolist()}",
-                                 mode=act.mode, state=x)
-                u = np.clip(u_raw, -plan.u_max, plan.u_max)
-                self.max_abs_u = max(self.max_abs_u, float(np.max(np.abs(u))))
-                if self.log is not None:
-                    self.log.row(t, self.j, act.mode, act.plan.name, u, x)
-                self.samples += 1
-                self.observer.on_sample(t, self.j, act.mode, act.plan.name, x, u)
-                if self.realtime:
-                    lag = (wall0 + t + dt) - time.monotonic()
-                    if lag > 0:
-                        time.sleep(lag)
-                t_prev = t
-                t_dev, x = self.backend.step(u)
-                t = float(t_dev) - t0
-        except _Fault as f:
-            status = "faulted"
-            fault = self._fault_record(f.kind, f.message, t, act, f.info.get("state", x), f.info.get("guard"))
-        except PlantFault as exc:
-            status = "faulted"
-            fault = self._fault_record("plant", str(exc), t, act, x, None)
-        except KeyboardInterrupt:
-            status = "aborted"
-            fault = None
-            if act is not None:
-                self._close_atom(t, "interrupted")
-        except DmdlError as exc:
-            status = "faulted"
-            fault = self._fault_record("error", str(exc), t, act, x, None)
+                self._close_atom(t, why)
+                if plan.duration is None:
+                    self._jump(t, src, "end", why, x, t_loc)
+                    return False
+                raise _Fault("no-atom", f"atom '{act.plan.name}' ended at t = {t:.3f} s, before the "
+                             f"run's {plan.duration:g} s, and no atom follows", mode=src, state=x)
+            self._close_atom(t, why)
+            act = self.act = self._begin(nxt, t, x, u)
+            self._jump(t, src, act.mode, why, x, t_loc)
+            jumps_here += 1
+            if jumps_here > self.max_jumps_per_instant:
+                raise _Fault("zeno", f"{jumps_here} transitions at t = {t:.4f} s without time passing "
+                             f"(last guard '{why}')", guard=why, mode=act.mode, state=x)
+        if act is None:
+            u = np.zeros(self.plant.n_inputs)
+            mode = atom = "safe"
+        else:
+            u_raw = act.controller(t, x)
+            if act.controller.phase != act.phase and not act.idle:
+                src = act.mode
+                act.phase = act.controller.phase
+                self._jump(t, src, act.mode, act.controller.phase_reason or f"phase {act.phase}", x)
+            if not np.all(np.isfinite(u_raw)):
+                raise _Fault("non-finite-input", f"controller of '{act.plan.name}' returned {u_raw.tolist()}",
+                             mode=act.mode, state=x)
+            u = np.clip(u_raw, -plan.u_max, plan.u_max)
+            mode, atom = act.mode, act.plan.name
+        self.u = u
+        self.max_abs_u = max(self.max_abs_u, float(np.max(np.abs(u))))
+        if self.log is not None:
+            self.log.row(t, self.j, mode, atom, u, x)
+        self.samples += 1
+        self.observer.on_sample(t, self.j, mode, atom, x, u)
+        if self.realtime:
+            lag = (self._wall0 + t + plan.dt) - time.monotonic()
+            if lag > 0:
+                time.sleep(lag)
+        self.t_prev = t
+        t_dev, x = self.backend.step(u)
+        self.t, self.x = float(t_dev) - t0, np.asarray(x, dtype=float)
+        return True
+
+    def run(self) -> RunResult:
+        """Run the string to its end; the backend is stopped safely whatever happens."""
+        status, fault = "completed", None
+        self.t, self.x, self.act = 0.0, self.plan.x0.copy(), None
+        try:
+            self.start()
+            while self.sample():
+                pass
+        except BaseException as exc:  # noqa: BLE001 - classified below, re-raised if unknown
+            status, fault = self.classify(exc)
         finally:
             self.backend.stop()
             if self.log is not None:
                 self.log.close()
-        if status == "faulted" and act is not None:
+        return self.result(status, fault)
+
+    def classify(self, exc: BaseException) -> tuple[str, dict[str, Any] | None]:
+        """The status and fault record for an exception that ended the run (others re-raise)."""
+        t, x, act = self.t, self.x, self.act
+        if isinstance(exc, _Fault):
+            fault = self._fault_record(exc.kind, exc.message, t, act, exc.info.get("state", x), exc.info.get("guard"))
+        elif isinstance(exc, PlantFault):
+            fault = self._fault_record("plant", str(exc), t, act, x, None)
+        elif isinstance(exc, KeyboardInterrupt):
+            if act is not None:
+                self._close_atom(t, "interrupted")
+            return "aborted", None
+        elif isinstance(exc, DmdlError):
+            fault = self._fault_record("error", str(exc), t, act, x, None)
+        else:
+            raise exc
+        if act is not None:
             self._close_atom(t, "fault")
+        return "faulted", fault
+
+    def result(self, status: str, fault: dict[str, Any] | None) -> RunResult:
+        plan, plant = self.plan, self.plant
         return RunResult(
             status=status,
             plant=plant.name,
-            duration_s=float(t),
+            duration_s=float(self.t),
             atoms=self.atom_records,
             transitions=self.transitions,
-            final_state={n: float(v) for n, v in zip(plant.state_names, x)},
+            final_state={n: float(v) for n, v in zip(plant.state_names, self.x)},
             max_abs_u=self.max_abs_u,
             u_max=float(plan.u_max[0]) if plan.u_max.size == 1 else plan.u_max.tolist(),
             fault=fault,
