@@ -4,6 +4,22 @@
 for a valid script, the :class:`~dmdl.automaton.plan.Plan` the executor runs.
 """
 
-from dmdl.checker.check import CheckResult, ScriptFileError, check_bytes, check_file, check_script, check_source
+from dmdl.checker.check import (
+    CheckResult,
+    ScriptFileError,
+    check_bytes,
+    check_file,
+    check_fragment,
+    check_script,
+    check_source,
+)
 
-__all__ = ["CheckResult", "ScriptFileError", "check_bytes", "check_file", "check_script", "check_source"]
+__all__ = [
+    "CheckResult",
+    "ScriptFileError",
+    "check_bytes",
+    "check_file",
+    "check_fragment",
+    "check_script",
+    "check_source",
+]

@@ -21,7 +21,8 @@ The rule is what makes DMDL context sensitive (thesis Section 2.2, Fig. 2.3, SPE
 
 from __future__ import annotations
 
-__all__ = ["CheckResult", "check_source", "check_file", "check_bytes", "check_script", "ScriptFileError"]
+__all__ = ["CheckResult", "check_source", "check_file", "check_bytes", "check_script", "check_fragment",
+           "ScriptFileError", "DECLARATION_KEYWORDS"]
 
 import math
 from collections.abc import Callable
@@ -757,8 +758,14 @@ def _source_text(source: str, span: ast.Span) -> str:
     return " ".join(source[span.start_pos:span.end_pos].split())
 
 
-def check_script(script: ast.Script) -> CheckResult:
-    """Check a parsed script; see the module docstring for the passes."""
+def check_script(script: ast.Script, *, start: str | None = None, x0_override: NDArray | None = None,
+                 live: bool = False) -> CheckResult:
+    """Check a parsed script; see the module docstring for the passes.
+
+    ``start`` and ``x0_override`` replace the plant's declared start (the REPL checks a fragment
+    against where the plant is now: the point it holds, and its measured state).  ``live``: the
+    string may end on an open-ended hold (the REPL keeps it running until the next fragment).
+    """
     c = _Checker(script)
     c.script_atom_names = {a.name.id for a in script.atoms}  # type: ignore[attr-defined]
     c.start_point = None  # type: ignore[attr-defined]
@@ -772,7 +779,14 @@ def check_script(script: ast.Script) -> CheckResult:
     pdecl = script.plant
     x0: NDArray | None = None
     start_name: str | None = None
-    if pdecl.start is None:
+    if start is not None:
+        if start not in c.points:
+            c._unknown("point", start, pdecl.span, c.points)
+        else:
+            start_name, x0 = start, c.points[start].state.copy()
+        if x0_override is not None:
+            x0 = np.asarray(x0_override, dtype=float).copy()
+    elif pdecl.start is None:
         start_name = None
     elif isinstance(pdecl.start, ast.Name):
         sp = c.points.get(pdecl.start.id)
@@ -794,7 +808,7 @@ def check_script(script: ast.Script) -> CheckResult:
         c.choreos[ch.name.id] = ch
     # the start state: match it to the first atom's source point
     run = script.run
-    if run is not None and x0 is not None and start_name is None:
+    if run is not None and x0 is not None and start_name is None and start is None:
         first_uses: list[tuple[AtomInfo, ast.Node, float | None]] = []
         c.expand(run.items[:1], (), first_uses)
         if first_uses and first_uses[0][0].source:
@@ -840,7 +854,7 @@ def check_script(script: ast.Script) -> CheckResult:
         uses = c.check_string(run.items, run)
         if uses:
             last, lnode, ldur = uses[-1]
-            if total is None and ldur is None and last.duration is None and last.make_until is None \
+            if not live and total is None and ldur is None and last.duration is None and last.make_until is None \
                     and not (last.design and last.kind == "turn"):
                 c.error("never-ends", f"the run never ends: its last atom, {last.name}, has no duration or guard",
                         lnode.span, "give the run a duration: `run ... for 10 s`, or the atom one: `... for 5 s`")
@@ -915,3 +929,37 @@ def check_bytes(data: bytes | str, filename: str) -> CheckResult:
         text = exc.source if getattr(exc, "source", None) else (data if isinstance(data, str) else data.decode("utf-8", "replace"))
         return CheckResult(False, list(exc.diagnostics), text, filename)
     return check_script(script)
+
+
+DECLARATION_KEYWORDS = ("atom", "point", "orbit", "choreography")
+
+
+def check_fragment(base: str, fragment: str, *, at: str | None, x: NDArray | None = None,
+                   filename: str = "<repl>") -> tuple[CheckResult, str]:
+    """Check a live fragment in the context of a script's declarations.
+
+    ``base`` is the script text (its ``run`` line, if any, is dropped); ``fragment`` is either
+    declarations (``atom pump = ...``) or a sequence to run (``pump, balance for 5 s``), checked
+    as a ``run`` line starting at point ``at`` from state ``x``.  Returns the result and the new
+    base text (with the fragment's declarations added, for the next fragment).
+    """
+    from dmdl.parser import parse
+
+    try:
+        script = parse(base, filename)
+        text = base
+        if script.run is not None:
+            sp = script.run.span
+            text = base[:sp.start_pos] + base[sp.end_pos:]
+    except ScriptErrors as exc:
+        return CheckResult(False, list(exc.diagnostics), base, filename), base
+    frag = fragment.strip()
+    is_decl = frag.split(None, 1)[0] in DECLARATION_KEYWORDS if frag else False
+    combined = text.rstrip("\n") + "\n" + (frag if is_decl else "run " + frag) + "\n"
+    try:
+        script = parse(combined, filename)
+    except ScriptErrors as exc:
+        return CheckResult(False, list(exc.diagnostics), combined, filename), base
+    result = check_script(script, start=at, x0_override=x, live=True)
+    new_base = combined if (is_decl and result.ok) else base
+    return result, new_base
