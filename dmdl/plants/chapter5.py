@@ -166,6 +166,9 @@ class CartDoublePendulum(Plant):
     def _f(self, x, u):
         return self._core.f(x, u)
 
+    def _f1(self, x, u):
+        return self._core.f1(x, u)
+
     def _jacobian(self, x, u):
         return self._core.jacobian(x, u)
 

@@ -13,6 +13,8 @@ __all__ = ["RotaryDoublePendulum", "TwoLinkCore"]
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -83,6 +85,23 @@ class TwoLinkCore:
         r2, r3, m12 = self.rhs(x, u)
         det = self.J2 * self.I3 - m12 * m12
         return (self.I3 * r2 - m12 * r3) / det, (self.J2 * r3 - m12 * r2) / det
+
+    def f1(self, x: NDArray, u: NDArray) -> NDArray:
+        """:meth:`f` at one real state with scalar ``math``: the integrator's hot path."""
+        _, w1, q2, w2, q3, w3 = x.tolist()
+        v = float(u[0])
+        c = self.c
+        s2, c2, s3, c3 = math.sin(q2), math.cos(q2), math.sin(q3), math.cos(q3)
+        sd, cd = math.sin(q2 - q3), math.cos(q2 - q3)
+        r2 = -self.mu2 * w2 - c * w3 * w3 * sd + self.k2 * self.g * s2 - v * self.k2 * self.L1 * c2
+        r3 = -self.mu3 * w3 + c * w2 * w2 * sd + self.k3 * self.g * s3 - v * self.k3 * self.L1 * c3
+        if self.centrifugal:
+            w1sq = w1 * w1
+            r2 += (self.J2 * s2 * c2 + c * c2 * s3) * w1sq
+            r3 += (self.I3 * s3 * c3 + c * s2 * c3) * w1sq
+        m12 = c * cd
+        det = self.J2 * self.I3 - m12 * m12
+        return np.array((w1, v, w2, (self.I3 * r2 - m12 * r3) / det, w3, (self.J2 * r3 - m12 * r2) / det))
 
     def f(self, x: NDArray, u: NDArray) -> NDArray:
         """The vector field of the six states ``(theta1, w1, theta2, w2, theta3, w3)``."""
@@ -236,6 +255,9 @@ class RotaryDoublePendulum(Plant):
 
     def _f(self, x, u):
         return self._core.f(x, u)
+
+    def _f1(self, x, u):
+        return self._core.f1(x, u)
 
     def _jacobian(self, x, u):
         return self._core.jacobian(x, u)
