@@ -1,0 +1,51 @@
+"""The installed wheel works outside the source tree: the grammar ships inside the package."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import ROOT, SCRIPTS
+
+pytestmark = pytest.mark.slow
+
+PROBE = r"""
+import sys, dmdl, importlib.resources as r
+from pathlib import Path
+here = Path(dmdl.__file__).resolve()
+assert str(here).startswith(sys.argv[1]), f"dmdl imported from {here}, not the wheel"
+g = r.files("dmdl.grammar") / "dmdl.lark"
+assert g.is_file() and str(Path(str(g)).resolve()).startswith(sys.argv[1]), g
+from dmdl.checker import check_file
+res = check_file(sys.argv[2])
+assert res.ok, res.render()
+from dmdl.cli import main
+raise SystemExit(main(["check", sys.argv[2]]))
+"""
+
+
+def test_wheel_installs_and_checks_a_script_outside_the_tree(tmp_path):
+    wheels = tmp_path / "wheels"
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(ROOT)],
+                           capture_output=True, text=True, timeout=600)
+    assert build.returncode == 0, build.stderr
+    (wheel,) = wheels.glob("dmdl-*.whl")
+    target = tmp_path / "site"
+    inst = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target),
+                           str(wheel)], capture_output=True, text=True, timeout=600)
+    assert inst.returncode == 0, inst.stderr
+    assert (target / "dmdl" / "grammar" / "dmdl.lark").is_file()
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    script = work / "swingup.chor"
+    script.write_text((SCRIPTS / "swingup.chor").read_text())
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env["PYTHONPATH"] = str(target)
+    probe = subprocess.run([sys.executable, "-c", PROBE, str(target.resolve()), str(script)], cwd=work, env=env,
+                           capture_output=True, text=True, timeout=300)
+    assert probe.returncode == 0, probe.stdout + probe.stderr
+    assert "ok:" in probe.stdout
