@@ -107,8 +107,8 @@ class CheckResult:
     def to_json(self) -> dict[str, Any]:
         return {
             "ok": self.ok,
-            "errors": [d.to_json() for d in self.diagnostics if d.severity == "error"],
-            "warnings": [d.to_json() for d in self.diagnostics if d.severity == "warning"],
+            "errors": [_contract(d) for d in self.diagnostics if d.severity == "error"],
+            "warnings": [_contract(d) for d in self.diagnostics if d.severity == "warning"],
             "atoms": self.atoms,
         }
 
@@ -123,6 +123,7 @@ class _Checker:
         self.atoms: dict[str, AtomInfo] = {}
         self.choreos: dict[str, ast.ChoreographyDecl] = {}
         self.energy: Callable[[Any], float] | None = None
+        self.rejected_points: set[str] = set()  # defined, but invalid (reported once, there)
 
     # -- reporting -------------------------------------------------------------------------
 
@@ -289,6 +290,7 @@ class _Checker:
             declared[name] = p.name.span
             x = self.state_of(p.value)
             if x is None:
+                self.rejected_points.add(name)
                 continue
             r, u = plant.stationary_residual(x)
             if r > STATIONARY_TOL * (1 + float(np.linalg.norm(x))):
@@ -298,6 +300,7 @@ class _Checker:
                 self.error("not-stationary",
                            f"point {name} is not stationary for any |u| <= {_fmt_bound(plant.u_max)}: "
                            f"the smallest |f(x, u)| is {r:.3g}", p.value.span, hint)
+                self.rejected_points.add(name)
                 continue
             self.points[name] = PointInfo(name, x, p.name.span, u_eq=u if np.any(np.abs(u) > 1e-12) else None)
         for o in self.script.orbits:
@@ -348,6 +351,8 @@ class _Checker:
 
     def _point(self, n: ast.Name, *, orbit_ok: bool = False, point_ok: bool = True) -> str | None:
         p = self.points.get(n.id)
+        if p is None and n.id in self.rejected_points:
+            return None  # already reported where it is defined
         if p is None:
             valid = [k for k, v in self.points.items() if (v.kind == "orbit") == (orbit_ok and not point_ok) or
                      (orbit_ok and point_ok)]
@@ -393,8 +398,11 @@ class _Checker:
             d = self.convert(a.duration.value, Value.as_time)
             if d is not None and d <= 0:
                 self.error("bad-duration", f"a duration must be > 0, got {d:g} s", a.duration.span)
+                info.ok = False
             elif d is not None:
                 info.duration = d
+            else:
+                info.ok = False
         if (info.kind in ("hold", "move", "turn", "circle") and info.source is None):
             info.ok = False
         return info
@@ -705,6 +713,12 @@ class _Checker:
         self.resolved: list[dict[str, Any]] = []
         ok = True
         for k, (a, node, _dur) in enumerate(uses):
+            if a.kind != "affine" and (a.source is None or a.target is None):
+                # the atom's own points were rejected (and reported): where it leads is unknown,
+                # so the rule cannot be checked across it
+                here, prev = None, (a, node)
+                ok = False
+                continue
             if a.source is not None and here is not None and not self.same_point(here, a.source):
                 key = (here, a.name, id(node))
                 if key not in reported:
@@ -737,6 +751,28 @@ class _Checker:
             prev = (a, node)
         self.final_winding = winding
         return uses if ok else None
+
+
+_CONTRACT_KEYS = ("file", "line", "column", "end_line", "end_column", "code", "message", "hint")
+
+
+def _contract(d: Diagnostic) -> dict[str, Any]:
+    """A diagnostic as the ``--json`` contract has it: exactly these eight keys."""
+    j = d.to_json()
+    return {k: j.get(k) for k in _CONTRACT_KEYS}
+
+
+def _dedupe(diags: list[Diagnostic]) -> list[Diagnostic]:
+    """One copy of each diagnostic: a choreography checked on its own and again at each use
+    (or the run's first item, expanded also to find the start) must not repeat its errors."""
+    seen: set[tuple[Any, ...]] = set()
+    out = []
+    for d in diags:
+        key = (d.code, d.span.start_pos, d.span.end_pos, d.message)
+        if key not in seen:
+            seen.add(key)
+            out.append(d)
+    return out
 
 
 def _matrix_or_scalar(v: Value) -> Any:
@@ -810,7 +846,9 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
     run = script.run
     if run is not None and x0 is not None and start_name is None and start is None:
         first_uses: list[tuple[AtomInfo, ast.Node, float | None]] = []
+        n_diags = len(c.diags)
         c.expand(run.items[:1], (), first_uses)
+        del c.diags[n_diags:]  # only looking: the run line is checked (and reported) below
         if first_uses and first_uses[0][0].source:
             a0 = first_uses[0][0]
             p0 = c.points[a0.source]
@@ -827,7 +865,9 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
         first = None
         if run is not None:
             tmp: list[tuple[AtomInfo, ast.Node, float | None]] = []
+            n_diags = len(c.diags)
             c.expand(run.items[:1], (), tmp)
+            del c.diags[n_diags:]
             first = tmp[0][0].source if tmp else None
         if first is not None:
             start_name, x0 = first, c.points[first].state.copy()
@@ -854,15 +894,15 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
         uses = c.check_string(run.items, run)
         if uses:
             last, lnode, ldur = uses[-1]
-            if not live and total is None and ldur is None and last.duration is None and last.make_until is None \
+            if not live and last.ok and total is None and ldur is None and last.duration is None and last.make_until is None \
                     and not (last.design and last.kind == "turn"):
                 c.error("never-ends", f"the run never ends: its last atom, {last.name}, has no duration or guard",
                         lnode.span, "give the run a duration: `run ... for 10 s`, or the atom one: `... for 5 s`")
                 uses = None
     result.atoms = getattr(c, "resolved", [])
     result.plant = plant
-    errors = [d for d in c.diags if d.severity == "error"]
-    result.diagnostics = sorted(c.diags, key=lambda d: (d.span.line, d.span.column))
+    errors = [d for d in _dedupe(c.diags) if d.severity == "error"]
+    result.diagnostics = sorted(_dedupe(c.diags), key=lambda d: (d.span.line, d.span.column))
     result.ok = not errors
     result.info = {"rate_hz": c.rate, "start": start_name, "winding": getattr(c, "final_winding", None)}
     if result.ok and uses and x0 is not None:
