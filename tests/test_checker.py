@@ -620,15 +620,11 @@ def test_rejected_duration_does_not_also_say_never_ends() -> None:
 # -- known checker bugs (reported to the lead; strict: each flags when fixed) -------------------------
 
 
-@pytest.mark.xfail(strict=True, reason="checker bug: a run duration given but rejected (`run h for -2 s`) "
-                   "still gives never-ends, `has no duration or guard`")
 def test_rejected_run_duration_does_not_also_say_never_ends() -> None:
     text = "plant rotary_pendulum\natom h = hold down with lqr()\nrun h for -2 s\n"
     assert _codes(text) == [("bad-duration", 3, 7)]
 
 
-@pytest.mark.xfail(strict=True, reason="checker bug: an unknown atom anywhere in the run stops the "
-                   "stationary-point rule for the whole string (expand fails, check_string returns early)")
 def test_unknown_atom_does_not_hide_an_earlier_chain_break() -> None:
     """settle ends at down, balance begins at up: that break precedes the unknown `setle`."""
     text = ("plant rotary_pendulum\n  start at down\n"

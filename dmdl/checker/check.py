@@ -124,6 +124,7 @@ class _Checker:
         self.choreos: dict[str, ast.ChoreographyDecl] = {}
         self.energy: Callable[[Any], float] | None = None
         self.rejected_points: set[str] = set()  # defined, but invalid (reported once, there)
+        self._cycles: set[frozenset[str]] = set()
 
     # -- reporting -------------------------------------------------------------------------
 
@@ -482,15 +483,24 @@ class _Checker:
         try:
             info.design = library.design(cname, req)
         except DmdlError as exc:
-            code = "not-stabilisable" if "stabilis" in str(exc) else "design-failed"
-            self.error(code, f"{info.kind} {info.name}: {exc}", call.span,
-                       "choose another point or controller, or other weights" if info.kind == "hold" else None)
+            msg = str(exc)
+            pname = msg.split(":", 1)[0].strip()
+            kw = call.kwarg(pname) if pname.isidentifier() else None
+            if kw is not None:
+                # a parameter that does not fit the plant (a Q of the wrong size...): point at it
+                self.error("wrong-shape" if "shape" in msg or "expected a" in msg and "x" in msg else "bad-parameter",
+                           f"{cname}: {msg}", kw.value.span)
+            else:
+                code = "not-stabilisable" if "stabilis" in msg else "design-failed"
+                self.error(code, f"{info.kind} {info.name}: {msg}", call.span,
+                           "choose another point or controller, or other weights" if info.kind == "hold" else None)
             info.ok = False
             return
         region = info.design.region
         if info.kind == "hold" and region is not None and region.empty:
             self.error("empty-region", f"hold {info.name}: the region of attraction under |u| <= "
-                       f"{_fmt_bound(plant.u_max)} is empty: {region.describe()}", call.span,
+                       f"{_fmt_bound(plant.u_max)} is empty (the point's feed-forward u_eq = "
+                       f"{_fmt_bound(region.u_eq)} uses the whole bound)", call.span,
                        "the point needs more input than the bound leaves to the feedback")
             info.ok = False
 
@@ -636,8 +646,12 @@ class _Checker:
                     out.append((self.atoms[n], it, dur))
                 elif n in self.choreos:
                     if n in stack:
-                        self.error("recursive-choreography", f"choreography {n} uses itself", it.name.span,
-                                   related=((self.choreos[n].name.span, f"{n} is defined here"),))
+                        cycle = frozenset(stack[stack.index(n):])
+                        if cycle not in self._cycles:
+                            self._cycles.add(cycle)
+                            self.error("recursive-choreography", f"choreography {n} uses itself" + (
+                                f" (through {', '.join(stack[stack.index(n) + 1:])})" if len(cycle) > 1 else ""),
+                                it.name.span, related=((self.choreos[n].name.span, f"{n} is defined here"),))
                         ok = False
                         continue
                     start = len(out)
@@ -648,10 +662,11 @@ class _Checker:
                         out[-1] = (a, node, dur)
                 else:
                     known = [*self.atoms, *self.choreos]
-                    if n in self.script_atom_names:
-                        ok = False  # defined but invalid: already reported
-                        continue
-                    self._unknown("atom", n, it.name.span, known)
+                    if n not in self.script_atom_names:  # (defined but invalid: reported there)
+                        self._unknown("atom", n, it.name.span, known)
+                    # a placeholder: where the plant is after it is unknown, and the rule resumes
+                    # at the next atom whose point is known
+                    out.append((AtomInfo(None, n, "unknown", None, None, ok=False), it, None))  # type: ignore[arg-type]
                     ok = False
             elif isinstance(it, ast.Repeat):
                 count = int(it.count.value) if float(it.count.value).is_integer() else -1
@@ -699,10 +714,9 @@ class _Checker:
 
     def check_string(self, items: tuple[ast.Item, ...], run: ast.RunDecl | None) -> list[tuple[AtomInfo, ast.Node, float | None]] | None:
         uses: list[tuple[AtomInfo, ast.Node, float | None]] = []
-        if not self.expand(items, (), uses):
-            return None
+        expanded = self.expand(items, (), uses)
         if not uses:
-            return uses
+            return uses if expanded else None
         plant = self.plant
         assert plant is not None
         angle_idx = [i for i, n in enumerate(plant.state_names) if n in plant.angles]
@@ -713,7 +727,7 @@ class _Checker:
         self.resolved: list[dict[str, Any]] = []
         ok = True
         for k, (a, node, _dur) in enumerate(uses):
-            if a.kind != "affine" and (a.source is None or a.target is None):
+            if a.kind not in ("affine",) and (a.source is None or a.target is None):
                 # the atom's own points were rejected (and reported): where it leads is unknown,
                 # so the rule cannot be checked across it
                 here, prev = None, (a, node)
@@ -750,7 +764,7 @@ class _Checker:
             here = tgt
             prev = (a, node)
         self.final_winding = winding
-        return uses if ok else None
+        return uses if ok and expanded else None
 
 
 _CONTRACT_KEYS = ("file", "line", "column", "end_line", "end_column", "code", "message", "hint")
@@ -885,16 +899,18 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
         c.start_point = saved  # type: ignore[attr-defined]
     uses = None
     total = None
+    run_duration_rejected = False
     if run is not None:
         if run.duration is not None:
             total = c.convert(run.duration.value, Value.as_time)
             if total is not None and total <= 0:
                 c.error("bad-duration", f"a duration must be > 0, got {total:g} s", run.duration.span)
                 total = None
+            run_duration_rejected = total is None
         uses = c.check_string(run.items, run)
         if uses:
             last, lnode, ldur = uses[-1]
-            if not live and last.ok and total is None and ldur is None and last.duration is None and last.make_until is None \
+            if not live and last.ok and not run_duration_rejected and total is None and ldur is None and last.duration is None and last.make_until is None \
                     and not (last.design and last.kind == "turn"):
                 c.error("never-ends", f"the run never ends: its last atom, {last.name}, has no duration or guard",
                         lnode.span, "give the run a duration: `run ... for 10 s`, or the atom one: `... for 5 s`")

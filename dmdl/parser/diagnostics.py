@@ -103,7 +103,10 @@ def render_span(span: Span, source: str | None) -> list[str]:
             src_lines = [*src_lines, ""]
         else:
             return []
-    text = src_lines[span.line - 1].replace("\t", " ")
+    # control characters (a NUL in a binary file...) are shown as one replacement character
+    # each, so the terminal gets no raw bytes and the caret stays under its column
+    text = "".join(" " if ch == "\t" else ("\ufffd" if ord(ch) < 32 or ord(ch) == 127 else ch)
+                   for ch in src_lines[span.line - 1])
     width = len(str(span.line))
     start = max(span.column - 1, 0)
     if span.end_line == span.line:
