@@ -332,6 +332,127 @@ class RigBackend:
 
     close = stop
 
+    # -- the live REPL: a safe stop that keeps the link, and re-arming -----------------------
+
+    #: True between :meth:`safe_stop` and :meth:`rearm`: disarmed, the link open, SAMPLEs read
+    safe_stopped: bool = False
+
+    def safe_stop(self) -> None:
+        """The rig's safe behaviour without closing the link (the live REPL, ``dmdl repl``).
+
+        Sends DISARM (the board brings the motor to rest and holds it; COMMANDs are ignored) and
+        waits briefly for its ACK, keeping the SAMPLEs that arrive meanwhile for :meth:`watch`.
+        The port stays open: :meth:`watch` reads the disarmed rig, :meth:`rearm` arms it again,
+        :meth:`stop` closes.  Idempotent and never raises, like :meth:`stop`.
+        """
+        self._running = False
+        self._u_held = 0.0  # disarmed: the board holds the motor, COMMANDs are ignored
+        tr = self._transport
+        if tr is None or tr.closed or self._stopped:
+            return
+        self.safe_stopped = True
+        try:
+            tr.send(Disarm())
+            self.disarm_sent += 1
+            r = tr.recv_until(DISARM_ACK_WAIT, Ack)  # SAMPLEs stay queued, in order, for watch()
+            while r is not None and not (isinstance(r.msg, Ack) and r.msg.acked == DISARM):
+                r = tr.recv_until(DISARM_ACK_WAIT, Ack)
+            if r is not None:
+                self.disarm_acked = True
+        except Exception:  # noqa: BLE001 - a safe stop must never raise; stop() tries again
+            pass
+
+    def watch(self) -> tuple[float, NDArray[np.float64]]:
+        """After :meth:`safe_stop`: wait for the next SAMPLE without commanding; return its device
+        time (s) and the state vector (the link angles stay unwrapped across the stop).
+
+        Raises
+        ------
+        PlantFault
+            When no valid SAMPLE comes within 3 sample periods (the host watchdog), when the
+            board resets (INFO while running) or when the link is lost.
+        """
+        if not self.safe_stopped or self._transport is None:
+            raise PlantFault("rig: watch() outside a safe stop (safe_stop() first)")
+        tr = self._transport
+        deadline = self.t_last_sample_received + WATCHDOG_PERIODS * self.period
+        if not math.isfinite(deadline):
+            deadline = time.monotonic() + WATCHDOG_PERIODS * self.period
+        got = False
+        try:
+            while True:
+                if got and tr.pending() == 0:
+                    break
+                r = tr.recv(0.0 if got else max(0.0, deadline - time.monotonic()))
+                if r is None:
+                    if got:
+                        break
+                    if time.monotonic() >= deadline:
+                        raise PlantFault(
+                            f"host watchdog: no valid SAMPLE for {WATCHDOG_PERIODS} sample periods "
+                            f"({WATCHDOG_PERIODS * self.period * 1e3:.0f} ms) from the disarmed {self._name()}"
+                        )
+                    continue
+                msg = r.msg
+                if isinstance(msg, Sample):
+                    got = True
+                    self._ingest(msg, r.t)
+                elif isinstance(msg, Info):
+                    raise PlantFault(f"rig {self._name()} sent INFO while disarmed: the board reset?")
+                # FAULTs of a disarmed rig (frame errors) and ACKs change nothing here.
+        except LinkError as e:
+            raise PlantFault(f"rig {self._name()}: link lost while disarmed ({e})") from e
+        self.samples += 1
+        return self._state()
+
+    def rearm(self) -> tuple[float, NDArray[np.float64]]:
+        """After :meth:`safe_stop`: ARM again, wait for its ACK and the first armed SAMPLE; return
+        its device time (s) and the state vector.  The link statistics carry on (unlike
+        :meth:`start`, which counts them afresh).
+
+        Raises
+        ------
+        PlantFault
+            (after sending DISARM) when the ACK or an armed SAMPLE does not come within
+            ``max(0.5 s, 10 periods)``, or the rig reports FAULT while arming.
+        """
+        if self._running:
+            raise PlantFault("rig: rearm() while armed")
+        if not self.safe_stopped or self._transport is None:
+            raise PlantFault("rig: rearm() outside a safe stop (safe_stop() first, or start())")
+        tr = self._transport
+        try:
+            tr.send(Arm())
+            ack_timeout = max(0.5, 10 * self.period)
+            deadline = time.monotonic() + ack_timeout
+            acked = False
+            while True:
+                remaining = deadline - time.monotonic()
+                r = tr.recv(max(0.0, remaining))
+                if r is None:
+                    if remaining <= 0:
+                        what = "an armed SAMPLE" if acked else "the ACK of ARM"
+                        raise PlantFault(f"rig {self._name()}: no {what} within {ack_timeout * 1e3:.0f} ms after ARM")
+                    continue
+                msg = r.msg
+                if isinstance(msg, Fault):
+                    raise PlantFault(f"rig {self._name()} reported {msg.describe()} while arming")
+                if isinstance(msg, Ack) and msg.acked == ARM:
+                    acked = True
+                elif isinstance(msg, Sample):
+                    self._ingest(msg, r.t)
+                    if acked and msg.armed:
+                        self.safe_stopped = False
+                        self._running = True
+                        self.samples += 1
+                        return self._state()
+        except LinkError as e:
+            self._fail(f"link lost during ARM ({e})", e)
+        except PlantFault:
+            self._disarm_quietly()
+            raise
+        raise AssertionError("unreachable")  # pragma: no cover
+
     def __enter__(self) -> RigBackend:
         return self
 
