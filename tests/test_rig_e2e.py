@@ -250,7 +250,7 @@ def test_two_percent_of_bytes_dropped_succeeds_or_stops_safely(rig, tmp_path, di
     out, err = finish(proc)
     check_no_traceback(err)
     assert proc.returncode in (0, 3), err
-    s = strict_json(out) if proc.returncode == 0 else json.loads(out)  # NaN: see the xfail below
+    s = strict_json(out) if proc.returncode == 0 else json.loads(out)
     assert s["status"] == {0: "completed", 3: "faulted"}[proc.returncode]
     if proc.returncode == 3:
         assert s["fault"]["kind"] == "plant" and len(s["fault"]["message"]) > 20
@@ -385,7 +385,7 @@ def test_rig_that_never_samples_is_refused_at_arming(rig, tmp_path):
     out, err = finish(proc, timeout=30)
     assert proc.returncode == 3, err
     check_no_traceback(err)
-    s = json.loads(out)  # NaN latencies: see the xfail below
+    s = json.loads(out)
     # the host gives up waiting for an armed SAMPLE, or the device's watchdog (100 ms after ARM
     # with no COMMAND) disarms first and says so: either way a fault before any COMMAND
     msg = s["fault"]["message"]
@@ -394,8 +394,6 @@ def test_rig_that_never_samples_is_refused_at_arming(rig, tmp_path):
     assert emu.counters()["arm_count"] == 1 and emu.counters()["disarm_count"] >= 1 and not emu.armed
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: RigBackend.link_stats() reports latency_ms as NaN when no "
-                   "COMMAND was sent, and `dmdl run --json` prints NaN, which is not JSON")
 def test_summary_is_strict_json_when_no_command_was_sent(rig, tmp_path):
     emu = rig()
     emu.stall()

@@ -235,8 +235,23 @@ class Executor:
         if plan.atoms:
             self.act = self._begin(0, self.t, self.x, self.u)
 
+    def open_ended(self) -> bool:
+        """True when the running atom is the string's last and a hold with no duration or guard:
+        it would hold forever, so in live mode it counts as the idle hold."""
+        a = self.act
+        if a is None or a.idle:
+            return False
+        p = a.plan
+        return (p.kind == "hold" and p.duration is None and p.make_until is None
+                and a.index == len(self.plan.atoms) - 1)
+
     def append(self, atoms: list[AtomPlan]) -> None:
-        """Extend the string while it runs (the live REPL); the next sample may start them."""
+        """Extend the string while it runs (the live REPL); the next sample may start them.
+
+        An idle hold, an open-ended last hold or the safe state hands over at once.
+        """
+        if self.live and self.open_ended():
+            self.act.idle = True  # type: ignore[union-attr]
         self.plan.atoms.extend(atoms)
         if self.act is None or self.act.idle:
             nxt = len(self.plan.atoms) - len(atoms)
@@ -245,6 +260,45 @@ class Executor:
                 self._close_atom(self.t, "next fragment")
             self.act = self._begin(nxt, self.t, self.x, self.u)
             self._jump(self.t, src, self.act.mode, "next fragment", self.x)
+
+    def halt(self, why: str, *, keep_hold: bool = True) -> list[str]:
+        """End the running atom now and drop the atoms queued after it (the live REPL's Ctrl-C,
+        or a fragment's time limit).  A hold keeps holding (idle) when ``keep_hold``; anything
+        else hands the plant to its safe behaviour (:meth:`make_safe`).  Returns the dropped names.
+        """
+        act = self.act
+        if act is None:
+            return []
+        dropped = [a.name for a in self.plan.atoms[act.index + 1:]]
+        del self.plan.atoms[act.index + 1:]
+        if keep_hold and act.plan.kind == "hold":
+            if not act.idle:
+                self._close_atom(self.t, why)
+                act.idle = True
+                self._jump(self.t, act.mode, f"{act.plan.name} (holding)", why, self.x)
+        else:
+            self.make_safe(why)
+        return dropped
+
+    def make_safe(self, why: str) -> None:
+        """No atom and nothing queued: u = 0 from the next sample, and ``backend.safe_stop()``
+        (DISARM on a rig) when the backend has one."""
+        act = self.act
+        if act is not None:
+            del self.plan.atoms[act.index + 1:]
+            self._close_atom(self.t, why)
+            self.act = None
+            try:
+                self._jump(self.t, act.mode + (" (holding)" if act.idle else ""), "safe", why, self.x)
+            except _Fault:
+                pass  # a chattering count must not keep the plant from being made safe
+        safe = getattr(self.backend, "safe_stop", None)
+        if safe is not None:
+            safe()
+
+    def resync(self, t_dev: float, x: NDArray) -> None:
+        """Take a new measurement from outside the loop (a rig re-armed after a safe stop)."""
+        self.t, self.x = float(t_dev) - self._t0, np.asarray(x, dtype=float)
 
     def sample(self) -> bool:
         """Process the sample at ``(t, x)`` and step the backend; False when the run has ended.
@@ -257,15 +311,18 @@ class Executor:
         t0 = self._t0
         if not np.all(np.isfinite(x)):
             raise _Fault("non-finite", "the state is not finite", mode=act.mode if act else None, state=x)
-        if act is not None and not act.idle:
+        if act is not None:
+            # the idle hold of live mode is watched too: leaving its region is still a fault
             ctx = self._ctx(act, t, x, u)
             if act.invariant is not None:
                 inside = act.invariant.value(ctx) >= 0
                 if inside:
                     act.inv_entered = True
                 elif act.inv_entered and act.plan.on_exit == "fault":
-                    raise _Fault("left-region", f"left {act.invariant.description} during hold "
-                                 f"'{act.plan.name}'", guard=act.invariant.description, mode=act.mode, state=x)
+                    raise _Fault("left-region", f"left {act.invariant.description} "
+                                 f"{'while holding' if act.idle else 'during hold'} '{act.plan.name}'"
+                                 + (" between fragments" if act.idle else ""),
+                                 guard=act.invariant.description, mode=act.mode, state=x)
         if not self.live:
             if self.until is not None and t >= self.until - 1e-9:
                 self._close_atom(t, f"--until {self.until:g} s")
@@ -331,6 +388,10 @@ class Executor:
             mode, atom = act.mode, act.plan.name
         self.u = u
         self.max_abs_u = max(self.max_abs_u, float(np.max(np.abs(u))))
+        # a rig gets its COMMAND before anything else is done with the sample
+        send = getattr(self.backend, "send_command", None) if not self.realtime else None
+        if send is not None:
+            send(u)
         if self.log is not None:
             self.log.row(t, self.j, mode, atom, u, x)
         self.samples += 1
@@ -340,7 +401,10 @@ class Executor:
             if lag > 0:
                 time.sleep(lag)
         self.t_prev = t
-        t_dev, x = self.backend.step(u)
+        if send is not None:
+            t_dev, x = self.backend.await_sample()  # type: ignore[attr-defined]
+        else:
+            t_dev, x = self.backend.step(u)
         self.t, self.x = float(t_dev) - t0, np.asarray(x, dtype=float)
         return True
 

@@ -28,6 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from dmdl.errors import DmdlError, LinkError, ParameterError, PlantFault, ShapeError
 from dmdl.io.protocol import (
+    FAULT_FRAME_ERRORS,
     ARM,
     DISARM,
     PROTO_VERSION,
@@ -224,35 +225,7 @@ class RigBackend:
                 if isinstance(r.msg, Sample):
                     self._ingest(r.msg, r.t)
             self._reset_stats()
-            tr.send(Arm())
-            ack_timeout = max(0.5, 10 * self.period)
-            deadline = time.monotonic() + ack_timeout
-            acked = False
-            while True:
-                remaining = deadline - time.monotonic()
-                r = tr.recv(max(0.0, remaining))
-                if r is None:
-                    if remaining <= 0:
-                        what = "an armed SAMPLE" if acked else "the ACK of ARM"
-                        raise PlantFault(
-                            f"rig {self._name()}: no {what} within {ack_timeout * 1e3:.0f} ms after ARM"
-                        )
-                    continue
-                msg = r.msg
-                if isinstance(msg, Fault):
-                    raise PlantFault(f"rig {self._name()} reported {msg.describe()} while arming")
-                if isinstance(msg, Ack) and msg.acked == ARM:
-                    acked = True
-                elif isinstance(msg, Sample):
-                    self._ingest(msg, r.t)
-                    if acked:
-                        if not msg.armed:
-                            raise PlantFault(
-                                f"rig {self._name()}: first SAMPLE after ACK(ARM) is not armed (status 0x{msg.status:02x})"
-                            )
-                        self._running = True
-                        self.samples += 1
-                        return self._state()
+            return self._arm(tr)
         except LinkError as e:
             self._fail(f"link lost during ARM ({e})", e)
         except PlantFault:
@@ -260,18 +233,11 @@ class RigBackend:
             raise
         raise AssertionError("unreachable")  # pragma: no cover
 
-    def step(self, u: ArrayLike | float) -> tuple[float, NDArray[np.float64]]:
-        """Send one COMMAND with ``u`` saturated to ``u_max``, then wait for the next SAMPLE;
-        return its device time (s) and the state vector.
-
-        Raises
-        ------
-        PlantFault
-            (after sending DISARM) when no valid SAMPLE comes within 3 sample periods of the
-            last one, when the device sends FAULT or stops being armed, or when the link is lost.
-        """
+    def send_command(self, u: ArrayLike | float) -> None:
+        """The first half of :meth:`step`: one COMMAND with ``u`` saturated to ``u_max``, sent
+        at once (the executor logs after sending, so a slow disk cannot delay the COMMAND)."""
         if not self._running or self._transport is None:
-            raise PlantFault("rig: step() before start() (or after a stop or a fault)")
+            raise PlantFault("rig: a COMMAND before start() (or after a stop or a fault)")
         try:
             arr = np.asarray(u, dtype=float).reshape(-1)
         except (TypeError, ValueError):
@@ -291,10 +257,31 @@ class RigBackend:
             self._u_held = value
             self.commands_sent += 1
             self._latencies.append(t_cmd - self.t_last_sample_received)
+        except LinkError as e:
+            self._fail(f"link lost ({e})", e)
+
+    def await_sample(self) -> tuple[float, NDArray[np.float64]]:
+        """The second half of :meth:`step`: wait for the next SAMPLE (host watchdog included)."""
+        if not self._running or self._transport is None:
+            raise PlantFault("rig: await_sample() before start() (or after a stop or a fault)")
+        try:
             return self._wait_sample()
         except LinkError as e:
             self._fail(f"link lost ({e})", e)
         raise AssertionError("unreachable")  # pragma: no cover
+
+    def step(self, u: ArrayLike | float) -> tuple[float, NDArray[np.float64]]:
+        """Send one COMMAND with ``u`` saturated to ``u_max``, then wait for the next SAMPLE;
+        return its device time (s) and the state vector.
+
+        Raises
+        ------
+        PlantFault
+            (after sending DISARM) when no valid SAMPLE comes within 3 sample periods of the
+            last one, when the device sends FAULT or stops being armed, or when the link is lost.
+        """
+        self.send_command(u)
+        return self.await_sample()
 
     def stop(self) -> None:
         """Send DISARM (best effort, even if the link is down), wait briefly for its ACK, close.
@@ -308,16 +295,20 @@ class RigBackend:
         self._stopped = True
         try:
             if not tr.closed:
-                tr.send(Disarm())
-                self.disarm_sent += 1
+                # DISARM again every 50 ms until its ACK comes: on a lossy link one frame may not
+                # arrive, and the board's watchdog should not be the only safety left
                 deadline = time.monotonic() + DISARM_ACK_WAIT
-                while (remaining := deadline - time.monotonic()) > 0:
-                    r = tr.recv_until(remaining, Ack)
-                    if r is None:
-                        break
-                    if isinstance(r.msg, Ack) and r.msg.acked == DISARM:
-                        self.disarm_acked = True
-                        break
+                while not self.disarm_acked and (remaining := deadline - time.monotonic()) > 0:
+                    tr.send(Disarm())
+                    self.disarm_sent += 1
+                    until = time.monotonic() + min(0.05, remaining)
+                    while (left := until - time.monotonic()) > 0:
+                        r = tr.recv_until(left, Ack)
+                        if r is None:
+                            break
+                        if isinstance(r.msg, Ack) and r.msg.acked == DISARM:
+                            self.disarm_acked = True
+                            break
         except Exception:  # noqa: BLE001 - stop() must never raise: it runs while unwinding
             pass
         finally:
@@ -414,7 +405,7 @@ class RigBackend:
         ------
         PlantFault
             (after sending DISARM) when the ACK or an armed SAMPLE does not come within
-            ``max(0.5 s, 10 periods)``, or the rig reports FAULT while arming.
+            the arming timeout (see :meth:`_arm`), or the rig reports FAULT while arming.
         """
         if self._running:
             raise PlantFault("rig: rearm() while armed")
@@ -422,30 +413,7 @@ class RigBackend:
             raise PlantFault("rig: rearm() outside a safe stop (safe_stop() first, or start())")
         tr = self._transport
         try:
-            tr.send(Arm())
-            ack_timeout = max(0.5, 10 * self.period)
-            deadline = time.monotonic() + ack_timeout
-            acked = False
-            while True:
-                remaining = deadline - time.monotonic()
-                r = tr.recv(max(0.0, remaining))
-                if r is None:
-                    if remaining <= 0:
-                        what = "an armed SAMPLE" if acked else "the ACK of ARM"
-                        raise PlantFault(f"rig {self._name()}: no {what} within {ack_timeout * 1e3:.0f} ms after ARM")
-                    continue
-                msg = r.msg
-                if isinstance(msg, Fault):
-                    raise PlantFault(f"rig {self._name()} reported {msg.describe()} while arming")
-                if isinstance(msg, Ack) and msg.acked == ARM:
-                    acked = True
-                elif isinstance(msg, Sample):
-                    self._ingest(msg, r.t)
-                    if acked and msg.armed:
-                        self.safe_stopped = False
-                        self._running = True
-                        self.samples += 1
-                        return self._state()
+            return self._arm(tr)
         except LinkError as e:
             self._fail(f"link lost during ARM ({e})", e)
         except PlantFault:
@@ -485,7 +453,7 @@ class RigBackend:
                 "max": float(lat.max()),
             }
         else:
-            latency = {"median": math.nan, "p99": math.nan, "max": math.nan}
+            latency = {"median": None, "p99": None, "max": None}  # no COMMAND sent: JSON null
         tr_stats = self._transport.stats() if self._transport is not None else dict(self._last_tr_stats)
         base = self._tr_base
         return {
@@ -503,6 +471,8 @@ class RigBackend:
             "clamped": self.clamped,
             "hellos": self._hellos,
             "disarm_acked": self.disarm_acked,
+            "device_frame_errors": self.device_frame_errors,
+            "arm_resent": self.arm_resent,
         }
 
     # -- internals -------------------------------------------------------------------------
@@ -557,6 +527,54 @@ class RigBackend:
         if problems:
             raise ParameterError(f"{who} does not fit the script: " + "; ".join(problems) + " (not armed)")
 
+    def _arm(self, tr: Any) -> tuple[float, NDArray[np.float64]]:
+        """Send ARM until its ACK comes (a lost ARM frame is sent again every
+        ``max(50 ms, 3 periods)``), then wait for the first armed SAMPLE; return the state.
+
+        The whole wait is bounded by ``max(0.5 s, 10 periods)``.  FAULT(3) (host frame errors)
+        is the board's report, not a stop: it is counted; any other FAULT ends the arming.
+        """
+        ack_timeout = max(0.5, 10 * self.period)
+        resend = max(0.05, 3 * self.period)
+        start = time.monotonic()
+        deadline = start + ack_timeout
+        tr.send(Arm())
+        next_arm = start + resend
+        acked = False
+        while True:
+            now = time.monotonic()
+            if not acked and now >= next_arm:
+                tr.send(Arm())
+                self.arm_resent += 1
+                next_arm = now + resend
+            remaining = deadline - now
+            r = tr.recv(max(0.0, min(remaining, next_arm - now) if not acked else remaining))
+            if r is None:
+                if time.monotonic() >= deadline:
+                    what = "armed SAMPLE" if acked else "ACK of ARM"
+                    raise PlantFault(f"rig {self._name()}: no {what} within {ack_timeout * 1e3:.0f} ms after ARM"
+                                     + (f" (ARM sent {1 + self.arm_resent} times)" if not acked else ""))
+                continue
+            msg = r.msg
+            if isinstance(msg, Fault):
+                if msg.code == FAULT_FRAME_ERRORS:
+                    self.device_frame_errors += msg.detail
+                    continue
+                raise PlantFault(f"rig {self._name()} reported {msg.describe()} while arming")
+            if isinstance(msg, Ack) and msg.acked == ARM:
+                acked = True
+            elif isinstance(msg, Sample):
+                self._ingest(msg, r.t)
+                if acked:
+                    if not msg.armed:
+                        raise PlantFault(
+                            f"rig {self._name()}: first SAMPLE after ACK(ARM) is not armed (status 0x{msg.status:02x})"
+                        )
+                    self.safe_stopped = False
+                    self._running = True
+                    self.samples += 1
+                    return self._state()
+
     def _wait_sample(self) -> tuple[float, NDArray[np.float64]]:
         assert self._transport is not None
         tr = self._transport
@@ -590,6 +608,10 @@ class RigBackend:
                 if msg.clamped:
                     self.clamped += 1
             elif isinstance(msg, Fault):
+                if msg.code == FAULT_FRAME_ERRORS:
+                    # the board's report of bad host frames; it stays armed (protocol v1)
+                    self.device_frame_errors += msg.detail
+                    continue
                 self._fail(f"rig {self._name()} reported {msg.describe()}")
             elif isinstance(msg, Info):
                 self._fail(f"rig {self._name()} sent INFO while running: the board reset?")
@@ -689,5 +711,7 @@ class RigBackend:
         self.clamped = 0
         self.disarm_sent = 0
         self.disarm_acked = False
+        self.device_frame_errors = 0  # FAULT(3) counts reported by the board
+        self.arm_resent = 0
         self._tr_base = self._transport.stats() if self._transport is not None else {}
         self._last_tr_stats = dict(self._tr_base)

@@ -42,7 +42,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmdl.automaton.executor import Executor, Observer
-from dmdl.automaton.guards import GuardContext
 from dmdl.automaton.history import History, Tee
 from dmdl.automaton.plan import AtomPlan, Plan
 from dmdl.checker import check_fragment
@@ -594,7 +593,6 @@ class LiveSession:
             try:
                 self._fragment_deadline()
                 ex.sample()
-                self._watch_idle_hold()
             except BaseException as exc:  # noqa: BLE001 - any fault: make the plant safe, go on
                 self._fault(exc)
             self._publish()
@@ -606,14 +604,8 @@ class LiveSession:
             raise SessionError(f"the plant moved on while the fragment was checked: the next fragment now "
                                f"starts at {now.point} ({now.describe()}); enter it again")
         if ex.act is None and self.is_rig and getattr(self.backend, "safe_stopped", False):
-            t_dev, x = self.backend.rearm()
-            # the executor's clock counts from its first sample (its private offset _t0)
-            ex.t, ex.x = float(t_dev) - ex._t0, np.asarray(x, dtype=float)
+            ex.resync(*self.backend.rearm())
         how = "queued" if now.status == "running" else "running"
-        if ex.act is not None and not ex.act.idle and now.status == "holding":
-            # an open-ended hold never ends by itself: it becomes the idle hold, which the
-            # executor hands over to the new fragment at once
-            ex.act.idle = True
         first = len(ex.plan.atoms)
         ex.append(atoms)
         frag = _Fragment(first, first + len(atoms) - 1, text, duration)
@@ -639,66 +631,26 @@ class LiveSession:
 
     def _cut(self, why: str) -> None:
         """End the running atom now; drop what is queued after it; a hold keeps holding."""
-        ex, act = self.ex, self.ex.act
-        assert act is not None
-        dropped = [a.name for a in ex.plan.atoms[act.index + 1:]]
-        del ex.plan.atoms[act.index + 1:]
+        ex = self.ex
+        assert ex.act is not None
+        self._fragments.clear()
+        dropped = ex.halt(why)
         if dropped:
             self._emit(SessionEvent("dropped", ex.t, f"dropped {', '.join(dropped)}: {why}"))
-        self._fragments.clear()
-        if act.plan.kind == "hold":
-            # the executor's own bookkeeping for a string that ends on a hold (Executor.sample)
-            ex._close_atom(ex.t, why)
-            act.idle = True
-            ex._jump(ex.t, act.mode, f"{act.plan.name} (holding)", why, ex.x)
-        else:
-            self._make_safe(why)
 
     def _make_safe(self, why: str) -> None:
         """The plant's safe behaviour now: no atom, nothing queued; u = 0 or DISARM."""
-        ex, act = self.ex, self.ex.act
         self._fragments.clear()
-        if act is not None:
-            if len(ex.plan.atoms) > act.index + 1:
-                del ex.plan.atoms[act.index + 1:]
-            ex._close_atom(ex.t, why)
-            ex.act = None
-            try:
-                ex._jump(ex.t, act.mode + (" (holding)" if act.idle else ""), "safe", why, ex.x)
-            except Exception:  # noqa: BLE001 - a chattering count must not keep the plant unsafe
-                pass
-        safe = getattr(self.driver, "safe_stop", None)
-        if safe is not None:
-            safe()
-
-    def _watch_idle_hold(self) -> None:
-        """The idle hold's region is watched too: a plant pushed out of it is made safe.
-
-        The executor checks a hold's invariant only while the hold runs as an atom of the
-        string; between fragments the REPL checks it here, the same way (leaving the region
-        once entered is a fault unless the script says ``until not in roa(...)``)."""
-        ex, act = self.ex, self.ex.act
-        if act is None or not act.idle or act.invariant is None or act.plan.on_exit != "fault":
-            return
-        inside = act.invariant.value(GuardContext(ex.t - act.t_start, ex.x, ex.u)) >= 0
-        if inside:
-            act.inv_entered = True
-        elif act.inv_entered:
-            raise _IdleFault(f"left {act.invariant.description} while holding '{act.plan.name}' "
-                             "between fragments")
+        self.ex.make_safe(why)  # calls the driver's safe_stop (DISARM on a rig)
 
     def _fault(self, exc: BaseException) -> None:
         ex, act = self.ex, self.ex.act
         t, x = ex.t, ex.x
-        if isinstance(exc, _IdleFault):
-            fault = {"kind": "left-region", "message": str(exc), "t": t, "mode": act.mode if act else None,
-                     "atom": act.plan.name if act else None}
-        else:
-            try:
-                _status, fault = ex.classify(exc)
-            except BaseException:  # noqa: BLE001 - not a plant fault: still make the plant safe
-                fault = {"kind": "internal", "message": f"{type(exc).__name__}: {exc}", "t": t,
-                         "mode": act.mode if act else None, "atom": act.plan.name if act else None}
+        try:
+            _status, fault = ex.classify(exc)
+        except BaseException:  # noqa: BLE001 - not a plant fault: still make the plant safe
+            fault = {"kind": "internal", "message": f"{type(exc).__name__}: {exc}", "t": t,
+                     "mode": act.mode if act else None, "atom": act.plan.name if act else None}
         assert fault is not None
         fault["state"] = {n: (float(v) if math.isfinite(v) else None) for n, v in zip(self.plant.state_names, x)}
         self.faults.append(fault)
@@ -787,10 +739,6 @@ class LiveSession:
                 self._on_event(ev)
             except Exception:  # noqa: BLE001 - a broken printer must not stop the plant's control
                 pass
-
-
-class _IdleFault(DmdlError, RuntimeError):
-    """An idle hold's plant left the hold's region of attraction."""
 
 
 # -- building a session from a script --------------------------------------------------------------
