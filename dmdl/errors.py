@@ -17,9 +17,11 @@ __all__ = [
     "PlantFault",
     "LinkError",
     "did_you_mean",
+    "positive",
 ]
 
 import difflib
+import math
 from collections.abc import Iterable
 
 
@@ -78,3 +80,14 @@ def did_you_mean(name: str, candidates: Iterable[str]) -> str | None:
     """The closest candidate to ``name`` by edit similarity, or None if none is close."""
     matches = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
     return matches[0] if matches else None
+
+
+def positive(name: str, value: object) -> float:
+    """``value`` as a finite float > 0, or a :class:`ParameterError` naming ``name``."""
+    try:
+        v = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name}: expected a real number > 0, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0:
+        raise ParameterError(f"{name}: expected a finite number > 0, got {v}")
+    return v

@@ -45,6 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from dmdl.control.base import Controller
 from dmdl.errors import ParameterError, ShapeError
+from dmdl.errors import positive as _positive
 
 FloatArray = NDArray[np.float64]
 
@@ -56,15 +57,6 @@ DUMBBELL_T2_REST: float = math.log(4.0) + 2.0 * math.pi / (3.0 * math.sqrt(3.0))
 # small enough beta2 so that x will rest at the new equilibrium").
 _DEFAULT_SETTLE = 25.0
 
-
-def _positive(name: str, value: object) -> float:
-    try:
-        v = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ParameterError(f"{name}: expected a real number > 0, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise ParameterError(f"{name}: expected a finite number > 0, got {v}")
-    return v
 
 
 def _nonneg(name: str, value: object) -> float:

@@ -31,6 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from dmdl.control.base import Controller
 from dmdl.errors import ParameterError, ShapeError, UnknownNameError
+from dmdl.errors import positive as _positive
 from dmdl.plants.base import Plant, wrap_angle
 
 #: the plants whose vertical link has the energy of (4.35)
@@ -104,15 +105,6 @@ def _coupling_sign(plant: Plant) -> float:
         )
     return math.copysign(1.0, b4)
 
-
-def _positive(name: str, value: object) -> float:
-    try:
-        v = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ParameterError(f"{name}: expected a real number > 0, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise ParameterError(f"{name}: expected a finite number > 0, got {v}")
-    return v
 
 
 def _check_delta(delta: object) -> float:

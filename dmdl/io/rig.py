@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dmdl.errors import DmdlError, LinkError, ParameterError, PlantFault, ShapeError
+from dmdl.errors import positive as _positive
 from dmdl.io.protocol import (
     FAULT_FRAME_ERRORS,
     ARM,
@@ -81,15 +82,6 @@ def plant_links(plant: Plant) -> int:
         )
     return k - 1
 
-
-def _positive(what: str, value: Any) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(f"{what}: expected a number > 0, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise ParameterError(f"{what}: expected a finite number > 0, got {v}")
-    return v
 
 
 def _f32_floor(x: float) -> float:
@@ -237,7 +229,7 @@ class RigBackend:
         """The first half of :meth:`step`: one COMMAND with ``u`` saturated to ``u_max``, sent
         at once (the executor logs after sending, so a slow disk cannot delay the COMMAND)."""
         if not self._running or self._transport is None:
-            raise PlantFault("rig: a COMMAND before start() (or after a stop or a fault)")
+            raise PlantFault("rig: step() before start() (or after a stop or a fault): no COMMAND sent")
         try:
             arr = np.asarray(u, dtype=float).reshape(-1)
         except (TypeError, ValueError):
