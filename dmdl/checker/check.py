@@ -60,18 +60,6 @@ class PointInfo:
     orbit: ast.OrbitDecl | None = None
 
 
-@dataclass(frozen=True)
-class Location:
-    """Where the plant is between atoms: a stationary point and the winding of its angles."""
-
-    point: str
-    winding: tuple[int, ...] = ()
-
-    def describe(self) -> str:
-        w = [n for n in self.winding if n]
-        return self.point + (f" (winding {', '.join(map(str, self.winding))})" if w else "")
-
-
 @dataclass
 class AtomInfo:
     decl: ast.Atom
@@ -132,6 +120,15 @@ class _Checker:
               related: tuple[tuple[ast.Span, str], ...] = ()) -> None:
         self.diags.append(Diagnostic(code, message, span, hint, related))
 
+    def repeated(self, seen: dict[str, ast.Span], name: str, span: ast.Span, code: str, message: str,
+                 first: str = "first defined here") -> bool:
+        """True (and reported) when ``name`` was seen before; else remember where it stands."""
+        if name in seen:
+            self.error(code, message, span, related=((seen[name], first),))
+            return True
+        seen[name] = span
+        return False
+
     def warn(self, code: str, message: str, span: ast.Span, hint: str | None = None) -> None:
         self.diags.append(Diagnostic(code, message, span, hint, severity="warning"))
 
@@ -170,11 +167,9 @@ class _Checker:
         seen: dict[str, ast.Span] = {}
         for kw in decl.params:
             key = kw.name.id
-            if key in seen:
-                self.error("duplicate-parameter", f"parameter {key} given twice", kw.name.span,
-                           related=((seen[key], "first given here"),))
+            if self.repeated(seen, key, kw.name.span, "duplicate-parameter", f"parameter {key} given twice",
+                             "first given here"):
                 continue
-            seen[key] = kw.name.span
             if key not in cls.defaults:
                 guess = did_you_mean(key, cls.defaults)
                 valid = ", ".join(cls.defaults) or "none"
@@ -193,11 +188,9 @@ class _Checker:
                 self.error("unknown-input", f"{name} has no input {iname!r}", ib.input.span,
                            f"did you mean {guess!r}?" if guess else f"inputs of {name}: {', '.join(cls.input_names)}")
                 continue
-            if iname in seen_in:
-                self.error("duplicate-bound", f"input {iname} bounded twice", ib.span,
-                           related=((seen_in[iname], "first bound here"),))
+            if self.repeated(seen_in, iname, ib.span, "duplicate-bound", f"input {iname} bounded twice",
+                             "first bound here"):
                 continue
-            seen_in[iname] = ib.span
             v = self.value(ib.bound)
             if v is None:
                 continue
@@ -252,12 +245,10 @@ class _Checker:
                                f"did you mean {guess!r}?" if guess else f"states: {', '.join(plant.state_names)}")
                     ok = False
                     continue
-                if n in seen:
-                    self.error("duplicate-coordinate", f"coordinate {n} given twice", c.name.span,
-                               related=((seen[n], "first given here"),))
+                if self.repeated(seen, n, c.name.span, "duplicate-coordinate", f"coordinate {n} given twice",
+                                 "first given here"):
                     ok = False
                     continue
-                seen[n] = c.name.span
                 v = self.value(c.value)
                 if v is None:
                     ok = False
@@ -284,11 +275,8 @@ class _Checker:
         declared: dict[str, ast.Span] = {}
         for p in self.script.points:
             name = p.name.id
-            if name in declared:
-                self.error("duplicate-point", f"point {name} is defined twice", p.name.span,
-                           related=((declared[name], "first defined here"),))
+            if self.repeated(declared, name, p.name.span, "duplicate-point", f"point {name} is defined twice"):
                 continue
-            declared[name] = p.name.span
             x = self.state_of(p.value)
             if x is None:
                 self.rejected_points.add(name)
@@ -306,11 +294,8 @@ class _Checker:
             self.points[name] = PointInfo(name, x, p.name.span, u_eq=u if np.any(np.abs(u) > 1e-12) else None)
         for o in self.script.orbits:
             name = o.name.id
-            if name in declared:
-                self.error("duplicate-point", f"{name} is already defined", o.name.span,
-                           related=((declared[name], "first defined here"),))
+            if self.repeated(declared, name, o.name.span, "duplicate-point", f"{name} is already defined"):
                 continue
-            declared[name] = o.name.span
             around = None
             if o.around is not None:
                 if o.around.id not in self.points:
@@ -336,11 +321,8 @@ class _Checker:
         declared: dict[str, ast.Span] = {}
         for a in self.script.atoms:
             name = a.name.id
-            if name in declared:
-                self.error("duplicate-atom", f"atom {name} is defined twice", a.name.span,
-                           related=((declared[name], "first defined here"),))
+            if self.repeated(declared, name, a.name.span, "duplicate-atom", f"atom {name} is defined twice"):
                 continue
-            declared[name] = a.name.span
             info = self._atom_info(a)
             if info is not None:
                 self.atoms[name] = info
@@ -414,12 +396,10 @@ class _Checker:
         seen: dict[str, ast.Span] = {}
         for kw in call.kwargs:
             key = kw.name.id
-            if key in seen:
-                self.error("duplicate-parameter", f"parameter {key} given twice", kw.name.span,
-                           related=((seen[key], "first given here"),))
+            if self.repeated(seen, key, kw.name.span, "duplicate-parameter", f"parameter {key} given twice",
+                             "first given here"):
                 ok = False
                 continue
-            seen[key] = kw.name.span
             ps = cspec.params.get(key)
             if ps is None:
                 guess = did_you_mean(key, cspec.params)

@@ -70,10 +70,6 @@ class ControllerSpec:
     doc: str
 
 
-def _diag_default(n: int) -> NDArray:
-    return np.eye(n)
-
-
 def _Q(req: DesignRequest) -> NDArray:
     n = req.plant.n_states
     Q = req.params.get("Q")
