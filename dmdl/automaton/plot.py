@@ -88,15 +88,24 @@ def plot_run(history: History, plan: Plan, path: str | Path, result: Any = None)
         ang = x[:, i]
         is_angle = plant.state_names[i] in plant.angles
         shown = np.unwrap(ang) if is_angle else ang
+        wrapped = is_angle and float(np.ptp(shown)) > 3 * np.pi
+        if wrapped:
+            # a link that goes round (turns, circling): draw it on the circle, broken at each wrap
+            shown = (ang + np.pi) % (2 * np.pi) - np.pi
         for mode, t0, t1 in segments:
             sel = (t >= t0) & (t <= t1)
-            ph.plot(shown[sel], x[sel, j], color=colour[mode], lw=1.0)
+            a_sel, v_sel = shown[sel].astype(float), x[sel, j].astype(float)
+            if wrapped and a_sel.size > 1:
+                breaks = np.flatnonzero(np.abs(np.diff(a_sel)) > np.pi) + 1
+                a_sel = np.insert(a_sel, breaks, np.nan)
+                v_sel = np.insert(v_sel, breaks, np.nan)
+            ph.plot(a_sel, v_sel, color=colour[mode], lw=1.0)
         ph.plot(shown[0], x[0, j], "ko", ms=4, label="start")
         ph.plot(shown[-1], x[-1, j], "k*", ms=8, label="end")
         _draw_regions(ph, plan, i, j, shown, x[:, j])
         ph.set_xlabel(f"{plant.state_names[i]} (rad)" if is_angle else plant.state_names[i])
         ph.set_ylabel(plant.state_names[j])
-        ph.set_title("phase portrait of the link; shaded: hold regions of attraction (slice)", fontsize=9)
+        ph.set_title("link phase portrait; grey: each hold's region L (slice)", fontsize=9)
         ph.legend(fontsize=8, loc="lower right")
         ph.grid(alpha=0.3)
     out = Path(path)
@@ -107,8 +116,8 @@ def plot_run(history: History, plan: Plan, path: str | Path, result: Any = None)
 
 def _draw_regions(ax: Any, plan: Plan, i: int, j: int, ang: np.ndarray, vel: np.ndarray) -> None:
     drawn = set()
-    lo, hi = float(np.min(ang)), float(np.max(ang))
-    vlo, vhi = float(np.min(vel)), float(np.max(vel))
+    lo, hi = float(np.nanmin(ang)), float(np.nanmax(ang))
+    vlo, vhi = float(np.nanmin(vel)), float(np.nanmax(vel))
     pad_a, pad_v = 0.15 * (hi - lo) + 0.2, 0.15 * (vhi - vlo) + 0.2
     A, V = np.meshgrid(np.linspace(lo - pad_a, hi + pad_a, 240), np.linspace(vlo - pad_v, vhi + pad_v, 200))
     for atom in plan.atoms:
@@ -123,7 +132,8 @@ def _draw_regions(ax: Any, plan: Plan, i: int, j: int, ang: np.ndarray, vel: np.
         except Exception:  # a region that cannot be sliced is simply not drawn
             continue
         if np.any(marg >= 0):
-            ax.contourf(A, V, marg, levels=[0, np.inf], colors=["C2"], alpha=0.25)
-            ax.contour(A, V, marg, levels=[0], colors=["C2"], linewidths=1.0)
+            # grey, so that the regions never share a colour with a mode's trajectory
+            ax.contourf(A, V, marg, levels=[0, np.inf], colors=["0.6"], alpha=0.25)
+            ax.contour(A, V, marg, levels=[0], colors=["0.35"], linewidths=1.0, linestyles="--")
             k = np.unravel_index(np.argmax(marg), marg.shape)
-            ax.annotate(f"L({atom.name})", (A[k], V[k]), fontsize=8, color="C2")
+            ax.annotate(f"L({atom.name})", (A[k], V[k]), fontsize=8, color="0.25")
