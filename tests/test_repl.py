@@ -11,6 +11,7 @@ called here independently of the REPL (the REPL must show the checker's own mess
 
 from __future__ import annotations
 
+import gc
 import io
 import json
 import os
@@ -200,6 +201,12 @@ def test_prompt_answers_while_the_plant_runs_at_200_hz(tmp_path):
 def test_terminal_session_on_the_rig_emulator(tmp_path):
     from dmdl.io.emulator import RigEmulator
 
+    # The emulator runs on a thread of this (large) test process: a garbage collection of the
+    # whole suite's objects could stall it past the host's 3-period watchdog (50 ms), which is
+    # a test artefact, not the REPL's behaviour.  Keep the collector out of the session.
+    gc.collect()
+    gc.freeze()
+    gc.disable()
     emu = RigEmulator("rotary_pendulum", rate_hz=60).start()  # the script's 60 Hz
     try:
         child = spawn(tmp_path, str(SCRIPT), "--device", emu.path)
@@ -213,6 +220,8 @@ def test_terminal_session_on_the_rig_emulator(tmp_path):
         assert emu.commands_received > 60 * 5  # it drove the rig for the swing-up's seconds
     finally:
         emu.stop()
+        gc.enable()
+        gc.unfreeze()
 
 
 # -- the session's rules, in process -----------------------------------------------------------
