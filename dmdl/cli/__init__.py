@@ -84,6 +84,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DmdlError as exc:
         print(f"dmdl {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:  # `dmdl ... | head`: the reader left; nothing more to say
+        return EXIT_OK
+    except Exception as exc:  # a bug in dmdl: say so plainly; DMDL_DEBUG=1 shows the traceback
+        import os
+        import traceback
+
+        print(f"dmdl {args.command}: internal error: {type(exc).__name__}: {exc}\n"
+              "this is a bug in dmdl; please report it with the command and the script "
+              "(run again with DMDL_DEBUG=1 for the traceback)", file=sys.stderr)
+        if os.environ.get("DMDL_DEBUG"):
+            traceback.print_exc()
+        return EXIT_USAGE
 
 
 if __name__ == "__main__":  # pragma: no cover
