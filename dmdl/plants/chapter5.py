@@ -13,7 +13,7 @@ __all__ = ["BallBeamCart", "CartDoublePendulum"]
 import numpy as np
 
 from dmdl.plants.base import Plant
-from dmdl.plants.rotary_double import _LINK_EQUILIBRIA, TwoLinkCore
+from dmdl.plants.rotary_double import TwoLinkCore, TwoLinkPlant
 
 
 class BallBeamCart(Plant):
@@ -99,7 +99,7 @@ class BallBeamCart(Plant):
         return {"level": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "flipped": [0.0, 0.0, np.pi, 0.0, 0.0, 0.0]}
 
 
-class CartDoublePendulum(Plant):
+class CartDoublePendulum(TwoLinkPlant):
     """Double pendulum on a cart, (5.6), with cart-acceleration input ``theta1ddot = u``.
 
     ``F = [[1, 0, 0], [0, I2 + m3 L2^2, m3l3 L2 cos(theta2 - theta3)], [0, ., I3]]``,
@@ -163,14 +163,3 @@ class CartDoublePendulum(Plant):
         )
         self._core.check(self.name)
 
-    def _f(self, x, u):
-        return self._core.f(x, u)
-
-    def _f1(self, x, u):
-        return self._core.f1(x, u)
-
-    def _jacobian(self, x, u):
-        return self._core.jacobian(x, u)
-
-    def _equilibria(self):
-        return dict(_LINK_EQUILIBRIA)

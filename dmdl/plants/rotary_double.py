@@ -9,7 +9,7 @@ lower block of ``F(theta)`` in (5.7).  The same two-link core, without the centr
 
 from __future__ import annotations
 
-__all__ = ["RotaryDoublePendulum", "TwoLinkCore"]
+__all__ = ["RotaryDoublePendulum", "TwoLinkCore", "TwoLinkPlant"]
 
 from dataclasses import dataclass
 
@@ -170,7 +170,24 @@ _LINK_EQUILIBRIA = {
 }
 
 
-class RotaryDoublePendulum(Plant):
+class TwoLinkPlant(Plant):
+    """A plant whose two vertical links are a :class:`TwoLinkCore` (set as ``self._core`` in
+    ``_setup``): the vector field, its fast path, the Jacobian and the four equilibria."""
+
+    def _f(self, x, u):
+        return self._core.f(x, u)
+
+    def _f1(self, x, u):
+        return self._core.f1(x, u)
+
+    def _jacobian(self, x, u):
+        return self._core.jacobian(x, u)
+
+    def _equilibria(self):
+        return dict(_LINK_EQUILIBRIA)
+
+
+class RotaryDoublePendulum(TwoLinkPlant):
     """Rotary double pendulum with motor-acceleration input, (3.11).
 
     ``theta1ddot = u`` and, for the two vertical links,
@@ -253,14 +270,3 @@ class RotaryDoublePendulum(Plant):
         )
         self._core.check(self.name)
 
-    def _f(self, x, u):
-        return self._core.f(x, u)
-
-    def _f1(self, x, u):
-        return self._core.f1(x, u)
-
-    def _jacobian(self, x, u):
-        return self._core.jacobian(x, u)
-
-    def _equilibria(self):
-        return dict(_LINK_EQUILIBRIA)
