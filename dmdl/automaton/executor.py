@@ -206,9 +206,9 @@ class Executor:
         except (ValueError, ArithmeticError):
             return None
 
-    def _end_reason(self, act: _Active, t: float, x: NDArray, u: NDArray) -> tuple[str, Guard | None] | None:
+    def _end_reason(self, act: _Active, t: float, ctx: GuardContext) -> tuple[str, Guard | None] | None:
         a = act.plan
-        ctx = self._ctx(act, t, x, u)
+        x = ctx.x
         # the until guard updates its memory at every sample, so evaluate it first
         if act.until is not None and act.until.fires(ctx):
             return f"until {act.until.description}", act.until
@@ -228,6 +228,11 @@ class Executor:
         self.t_prev: float | None = None
         self.act: _Active | None = None
         self._wall0 = time.monotonic()
+        # per-run constants of the sample loop (looked up once, not at every sample)
+        self._send = None if self.realtime else getattr(self.backend, "send_command", None)
+        self._zero_u = np.zeros(self.plant.n_inputs)
+        self._zero_u.setflags(write=False)
+        self._u_lim = float(plan.u_max[0]) if plan.u_max.size == 1 else None
         t_dev, x = self.backend.start(plan.x0.copy())
         # a rig's clock starts wherever the board's does: run time counts from its first sample
         self._t0 = float(t_dev)
@@ -309,11 +314,12 @@ class Executor:
         plan = self.plan
         t, x, u, act = self.t, self.x, self.u, self.act
         t0 = self._t0
-        if not np.all(np.isfinite(x)):
+        if not all(map(math.isfinite, x.tolist())):
             raise _Fault("non-finite", "the state is not finite", mode=act.mode if act else None, state=x)
+        ctx = None
         if act is not None:
             # the idle hold of live mode is watched too: leaving its region is still a fault
-            ctx = self._ctx(act, t, x, u)
+            ctx = GuardContext(t - act.t_start, x, u)
             if act.invariant is not None:
                 inside = act.invariant.value(ctx) >= 0
                 if inside:
@@ -332,7 +338,7 @@ class Executor:
                 return False
         # every transition that fires at this sample (bounded: Zeno is a fault)
         jumps_here = 0
-        while act is not None and not act.idle and (reason := self._end_reason(act, t, x, u)) is not None:
+        while act is not None and not act.idle and (reason := self._end_reason(act, t, ctx)) is not None:
             why, guard = reason
             t_loc = None
             if guard is not None and self.t_prev is not None and jumps_here == 0:
@@ -367,13 +373,14 @@ class Executor:
                              f"run's {plan.duration:g} s, and no atom follows", mode=src, state=x)
             self._close_atom(t, why)
             act = self.act = self._begin(nxt, t, x, u)
+            ctx = GuardContext(t - act.t_start, x, u)
             self._jump(t, src, act.mode, why, x, t_loc)
             jumps_here += 1
             if jumps_here > self.max_jumps_per_instant:
                 raise _Fault("zeno", f"{jumps_here} transitions at t = {t:.4f} s without time passing "
                              f"(last guard '{why}')", guard=why, mode=act.mode, state=x)
         if act is None:
-            u = np.zeros(self.plant.n_inputs)
+            u = self._zero_u
             mode = atom = "safe"
         else:
             u_raw = act.controller(t, x)
@@ -381,15 +388,24 @@ class Executor:
                 src = act.mode
                 act.phase = act.controller.phase
                 self._jump(t, src, act.mode, act.controller.phase_reason or f"phase {act.phase}", x)
-            if not np.all(np.isfinite(u_raw)):
-                raise _Fault("non-finite-input", f"controller of '{act.plan.name}' returned {u_raw.tolist()}",
+            raw = u_raw.tolist()
+            if not all(map(math.isfinite, raw)):
+                raise _Fault("non-finite-input", f"controller of '{act.plan.name}' returned {raw}",
                              mode=act.mode, state=x)
-            u = np.clip(u_raw, -plan.u_max, plan.u_max)
+            lim = self._u_lim
+            if lim is not None:
+                # one input: saturate as a float (np.clip costs more than the law itself)
+                v = raw[0]
+                u = np.array((lim if v > lim else -lim if v < -lim else v,))
+            else:
+                u = np.clip(u_raw, -plan.u_max, plan.u_max)
             mode, atom = act.mode, act.plan.name
         self.u = u
-        self.max_abs_u = max(self.max_abs_u, float(np.max(np.abs(u))))
+        au = max(map(abs, u.tolist()))
+        if au > self.max_abs_u:
+            self.max_abs_u = au
         # a rig gets its COMMAND before anything else is done with the sample
-        send = getattr(self.backend, "send_command", None) if not self.realtime else None
+        send = self._send
         if send is not None:
             send(u)
         if self.log is not None:

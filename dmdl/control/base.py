@@ -13,10 +13,39 @@ mode transitions, with ``phase_reason`` as the guard's description.
 
 from __future__ import annotations
 
-__all__ = ["Controller", "LinearFeedback"]
+__all__ = ["Controller", "LinearFeedback", "wrapped_error"]
+
+import math
+import os
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+
+_PI, _TAU = math.pi, 2.0 * math.pi
+
+# The compiled per-sample kernels of the hold (dmdl/control/_kernels.c), when the package was
+# built with a C compiler and DMDL_NATIVE is not "0"; otherwise the numpy code is used.
+if os.environ.get("DMDL_NATIVE", "1") != "0":
+    try:
+        from dmdl.control import _kernels as kernels
+    except ImportError:  # pragma: no cover - depends on the build
+        kernels = None
+else:
+    kernels = None
+
+
+def wrapped_error(x: NDArray, point: NDArray, angle_index: tuple[int, ...]) -> NDArray[np.float64]:
+    """``x - point`` with the coordinates in ``angle_index`` wrapped to ``[-pi, pi)``.
+
+    The hot path of every hold, evaluated at each control sample by the law and by its
+    region's guard: the few angles are wrapped as Python floats, which for the thesis's
+    small states costs a third of numpy's boolean-mask assignment.
+    """
+    e = (x - point).tolist()
+    for i in angle_index:
+        e[i] = (e[i] + _PI) % _TAU - _PI
+    return np.array(e)
 
 
 class Controller:
@@ -72,8 +101,7 @@ class LinearFeedback(Controller):
         self.x0 = np.asarray(x0, dtype=float)
         self.u0 = np.broadcast_to(np.asarray(u0, dtype=float), (K.shape[0],)).copy()
         self.wrap = np.zeros(self.x0.shape, bool) if wrap is None else np.asarray(wrap, bool)
+        self._wrap_index = tuple(int(i) for i in np.flatnonzero(self.wrap))
 
     def _u(self, t: float, x: NDArray) -> NDArray:
-        e = x - self.x0
-        e[self.wrap] = (e[self.wrap] + np.pi) % (2 * np.pi) - np.pi
-        return self.u0 - self.K @ e
+        return self.u0 - self.K.dot(wrapped_error(x, self.x0, self._wrap_index))

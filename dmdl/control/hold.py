@@ -16,7 +16,8 @@ __all__ = ["HoldController"]
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from dmdl.control.base import Controller
+from dmdl.control import base
+from dmdl.control.base import Controller, wrapped_error
 
 
 class HoldController(Controller):
@@ -39,15 +40,26 @@ class HoldController(Controller):
         self.point = np.asarray(point, dtype=float)
         self.u_eq = np.broadcast_to(np.asarray(u_eq, dtype=float), (k.shape[0],)).copy()
         self.angles = np.zeros(self.point.shape, bool) if angles is None else np.asarray(angles, bool)
+        self._angle_index = tuple(int(i) for i in np.flatnonzero(self.angles))
         self.region = region
         self.v = np.zeros(k.shape[0])
+        self._bias = self.u_eq + self.v
+        self._bias0 = float(self._bias[0])
+        # one input and the compiled kernel: the law is one call (see _u)
+        self._fast = None
+        if base.kernels is not None and k.shape[0] == 1:
+            self._fast = (np.ascontiguousarray(self.point), self.angles.astype(np.uint8),
+                          np.ascontiguousarray(k[0]))
 
     def _dx(self, x: NDArray) -> NDArray:
-        e = x - self.point
-        e[self.angles] = (e[self.angles] + np.pi) % (2 * np.pi) - np.pi
-        return e
+        return wrapped_error(x, self.point, self._angle_index)
 
     def _reset(self, x: NDArray) -> None:
+        self._choose_v(x)
+        self._bias = self.u_eq + self.v  # the law's constant part, fixed for the mode
+        self._bias0 = float(self._bias[0])
+
+    def _choose_v(self, x: NDArray) -> None:
         self.v = np.zeros(self.n_inputs)
         r = self.region
         if r is None or self.n_inputs != 1 or not bool(r.contains(x)):  # type: ignore[attr-defined]
@@ -69,5 +81,12 @@ class HoldController(Controller):
         dx = self._dx(np.array(x, dtype=float))
         return float(dx @ r.K @ dx) <= float(r.alpha0)  # type: ignore[attr-defined]
 
+    def __call__(self, t: float, x: ArrayLike) -> NDArray[np.float64]:
+        fast = self._fast
+        if fast is not None and type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous:
+            # the executor's hot path: one compiled call, the law does not depend on t
+            return np.array((base.kernels.affine(x, fast[0], fast[1], fast[2], self._bias0),))
+        return super().__call__(t, x)
+
     def _u(self, t: float, x: NDArray) -> NDArray:
-        return self.u_eq - self.k @ self._dx(x) + self.v
+        return self._bias - self.k.dot(self._dx(x))

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from dmdl.control import base as _base
+from dmdl.control.base import wrapped_error
 from dmdl.control.lqr import DEFAULT_TOL, _numeric, _pair, _square, _symmetric
 from dmdl.errors import ControlDesignError, ParameterError, ShapeError
 
@@ -410,12 +412,17 @@ class Region:
                 M = P.T @ self.K @ P
             else:
                 M = self.K
-            fast = (M, math.sqrt(self.alpha0), self.angles.copy(), self.center.copy())
+            fast = (np.ascontiguousarray(M), math.sqrt(self.alpha0),
+                    tuple(int(i) for i in np.flatnonzero(self.angles)), self.center.copy(),
+                    self.angles.astype(np.uint8))
             self._fast = fast
-        M, r0, ang, c = fast
-        dx = x - c
-        dx[ang] = (dx[ang] + math.pi) % (2.0 * math.pi) - math.pi
-        m = r0 - math.sqrt(max(float(dx @ M @ dx), 0.0))
+        M, r0, ang, c, mask = fast
+        kern = _base.kernels
+        if kern is not None and self.limit is None and x.flags.c_contiguous and x.dtype == np.float64:
+            # the common case, one compiled call (dmdl/control/_kernels.c)
+            return (r0 - math.sqrt(max(kern.quad(x, c, mask, M), 0.0))) / r0
+        dx = wrapped_error(x, c, ang)
+        m = r0 - math.sqrt(max(float(M.dot(dx).dot(dx)), 0.0))
         if self.limit is not None:
             m = min(m, float(np.min(self._box_scale * (self.limit - np.abs(dx)))))
         return m / r0
@@ -434,13 +441,13 @@ class Region:
         if fast is None:
             Kw = self.K @ st.w
             fast = (Kw, float(st.w @ Kw), 1.0 / math.sqrt(self._kkk[0]), float(self.u_eff[0]), abs(st.c),
-                    st.v_max, self.angles.copy(), self.center.copy(), math.sqrt(self.alpha0))
+                    st.v_max, tuple(int(i) for i in np.flatnonzero(self.angles)), self.center.copy(),
+                    math.sqrt(self.alpha0))
             self._fast_seg = fast
         Kw, gamma, s, ueff, ac, vmax, ang, c0, r0 = fast
-        dx = x - c0
-        dx[ang] = (dx[ang] + math.pi) % (2.0 * math.pi) - math.pi
-        a = float(dx @ self.K @ dx)
-        beta = float(dx @ Kw)
+        dx = wrapped_error(x, c0, ang)
+        a = float(self.K.dot(dx).dot(dx))
+        beta = float(dx.dot(Kw))
 
         def f(v: float) -> float:
             return s * (ueff - ac * abs(v)) - math.sqrt(max(a - 2.0 * beta * v + gamma * v * v, 0.0))

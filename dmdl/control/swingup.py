@@ -86,6 +86,10 @@ def link_energy(plant: Plant) -> Callable[[ArrayLike], NDArray[np.float64] | flo
 
     def energy(x: ArrayLike) -> NDArray[np.float64] | float:
         xa = np.asarray(x, dtype=float)
+        if xa.shape == (4,):
+            # one state (the controller's hot path): scalar math, no array temporaries
+            w = float(xa[_TH2D])
+            return 0.5 * inv_w0sq * w * w + math.cos(float(xa[_TH2]))
         if xa.shape[-1:] != (4,) or xa.ndim not in (1, 2):
             raise ShapeError(f"link energy of {plant.name}: expected x of shape (4,) or (N, 4), got {xa.shape}")
         e = 0.5 * inv_w0sq * xa[..., _TH2D] ** 2 + np.cos(xa[..., _TH2])
@@ -117,7 +121,7 @@ def _check_delta(delta: object) -> float:
 def _check_state(name: str, x: NDArray) -> NDArray:
     if x.shape != (4,):
         raise ShapeError(f"{name}: expected x of shape (4,), got {x.shape}")
-    if not np.all(np.isfinite(x)):
+    if not all(map(math.isfinite, x.tolist())):
         raise ParameterError(f"{name}: expected a finite state, got {x.tolist()}")
     return x
 
@@ -274,7 +278,8 @@ class SwingUpPulse(Controller):
         if self._t_prev is not None and t > self._t_prev:
             self._dt = t - self._t_prev  # the sample period, as the executor runs it
         self._t_prev = t
-        phi = float(wrap_angle(x[_TH2] - np.pi))  # 0 at the bottom
+        below = float(x[_TH2]) - math.pi
+        phi = (below + math.pi) % (2.0 * math.pi) - math.pi  # 0 at the bottom: wrap_angle, as a float
         prev, self._prev_phi = self._prev_phi, phi
         if self._pulse_sign:
             u = self._pulse_value(t)
