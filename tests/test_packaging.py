@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
@@ -23,6 +24,21 @@ assert g.is_file() and str(Path(str(g)).resolve()).startswith(sys.argv[1]), g
 from dmdl.checker import check_file
 res = check_file(sys.argv[2])
 assert res.ok, res.render()
+try:
+    from dmdl.plants import _native
+except ImportError:
+    print("native: none")
+else:
+    from dmdl.plants import load
+    from dmdl.plants.sim import SimBackend
+    kind = SimBackend(load("rotary_pendulum"), 60).integrator_kind
+    print("native:", Path(_native.__file__).resolve(), kind)
+try:
+    from dmdl.control import _kernels
+except ImportError:
+    print("kernels: none")
+else:
+    print("kernels:", Path(_kernels.__file__).resolve())
 from dmdl.cli import main
 raise SystemExit(main(["check", sys.argv[2]]))
 """
@@ -49,3 +65,12 @@ def test_wheel_installs_and_checks_a_script_outside_the_tree(tmp_path):
                            capture_output=True, text=True, timeout=300)
     assert probe.returncode == 0, probe.stdout + probe.stderr
     assert "ok:" in probe.stdout
+    # the compiled extensions ship in the wheel whenever they build here (they are optional: an
+    # install without a C compiler falls back to Python, and so may this source tree)
+    if importlib.util.find_spec("dmdl.plants._native") is not None:
+        native = [line for line in probe.stdout.splitlines() if line.startswith("native:")]
+        assert native and native[0].startswith(f"native: {target.resolve()}"), probe.stdout
+        assert native[0].endswith(" native"), probe.stdout
+    if importlib.util.find_spec("dmdl.control._kernels") is not None:
+        kern = [line for line in probe.stdout.splitlines() if line.startswith("kernels:")]
+        assert kern and kern[0].startswith(f"kernels: {target.resolve()}"), probe.stdout

@@ -15,7 +15,11 @@ A subclass provides, in the manner of scipy's ``OdeSolver``:
 5. ``_f(x, u)``: vectorised dynamics on ``(N, n)`` states and ``(N, m)`` inputs, written with
    numpy functions that also accept complex arrays (the linearisation uses the complex step);
 6. optionally ``_jacobian(x, u) -> (A, B)``, an analytic linearisation at one point;
-7. ``_equilibria()``: named equilibrium states (with ``u = 0``).
+7. ``_equilibria()``: named equilibrium states (with ``u = 0``);
+8. optionally ``_native_model() -> (model_id, params)``: the same vector field in the compiled
+   core (:mod:`dmdl.plants._native`, ids in :class:`dmdl.plants.integrate.NativeModel`), which
+   the simulated backend then integrates in C.  It must mirror ``_f1``/``_f`` operation for
+   operation; ``tests/test_native.py`` checks that it does.
 """
 
 from __future__ import annotations
@@ -101,6 +105,14 @@ class Plant:
         return {}
 
     _jacobian = None  # optionally a method (x, u) -> (A, B)
+
+    def _native_model(self) -> tuple[int, tuple[float, ...]] | None:
+        """The C model of this vector field: ``(model_id, params)``, or None (integrate in Python).
+
+        ``params`` are the constants the C code reads, derived exactly as ``_f1``/``_f`` derive
+        them.  A plant without one (any user-defined model) uses the Python integrator.
+        """
+        return None
 
     def _f1(self, x: NDArray, u: NDArray) -> NDArray:
         """``f`` at one real state ``(n,)`` and input ``(m,)``: the integrator's hot path.

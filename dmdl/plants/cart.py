@@ -45,5 +45,10 @@ class CartPendulum(Plant):
         B = np.array([[0.0], [1.0], [0.0], [c]])
         return A, B
 
+    def _native_model(self):
+        from dmdl.plants.integrate import NativeModel
+
+        return NativeModel.CART_PENDULUM, ()
+
     def _equilibria(self):
         return {"up": [0.0, 0.0, 0.0, 0.0], "down": [0.0, 0.0, np.pi, 0.0]}

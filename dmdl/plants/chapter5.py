@@ -95,6 +95,14 @@ class BallBeamCart(Plant):
         a5 = (F22 * r5 - F23 * r3) / det
         return np.stack([x[:, 1], v, w3, a3, w5, a5], axis=1)
 
+    def _native_model(self):
+        from dmdl.plants.integrate import NativeModel
+
+        p = self.params
+        return NativeModel.BALL_BEAM_CART, (
+            p["m5"], p["g"], self._m3l3, p["I5"], p["I3"], self._Ib, self._F33,
+        )
+
     def _equilibria(self):
         return {"level": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "flipped": [0.0, 0.0, np.pi, 0.0, 0.0, 0.0]}
 

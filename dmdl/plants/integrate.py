@@ -10,20 +10,48 @@ selection on every call, which costs more than the integration itself at control
 benchmark in ``bench/`` compares the two side by side.  The steps of the last interval are kept,
 so a guard that fired within it can be located in continuous time on the 7th-order dense
 output (the same interpolant as scipy's).
+
+:class:`NativeIntegrator` is the same integrator compiled (the C extension
+:mod:`dmdl.plants._native`, with the plant models' vector fields written in C): a plant that
+gives ``_native_model()`` is integrated there when the extension is built, and
+:class:`~dmdl.plants.sim.SimBackend` then does a whole sample in one C call.  Its kept steps are
+turned into :class:`StepRecord` objects only when asked for (a guard being located).
 """
 
 from __future__ import annotations
 
-__all__ = ["SampleIntegrator", "StepRecord"]
+__all__ = [
+    "NativeIntegrator",
+    "NativeModel",
+    "SampleIntegrator",
+    "StepRecord",
+    "STATUS_DIVERGED",
+    "STATUS_ERROR_NOT_FINITE",
+    "STATUS_OK",
+    "STATUS_STATE_NOT_FINITE",
+    "STATUS_STEP_UNDERFLOW",
+    "native_available",
+    "native_model",
+]
 
-from collections.abc import Callable
+import enum
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from scipy.integrate import DOP853
 
 from dmdl.errors import PlantFault
+
+if TYPE_CHECKING:
+    from dmdl.plants.base import Plant
+
+try:  # the compiled core; absent when the package was installed without a C compiler
+    from dmdl.plants import _native
+except ImportError:  # pragma: no cover - depends on the build
+    _native = None
 
 _A = DOP853.A[: DOP853.n_stages, : DOP853.n_stages]
 _B = DOP853.B
@@ -38,6 +66,35 @@ _ERR_EXP = -1.0 / (DOP853.error_estimator_order + 1)
 _SAFETY, _MIN_FACTOR, _MAX_FACTOR = 0.9, 0.2, 10.0
 # the stage rows of A, trimmed once so the inner loop does no slicing of the tableau
 _A_ROWS = [np.ascontiguousarray(_A[s, :s]) for s in range(_N_STAGES)]
+
+
+class NativeModel(enum.IntEnum):
+    """The vector fields the C extension knows (ids of ``_native.MODELS``; a test compares them)."""
+
+    PENDULUM = 0  #: DampedPendulum, params (damping,)
+    DOUBLE_INTEGRATOR = 1  #: DoubleIntegrator, params ()
+    TORUS = 2  #: Torus, params ()
+    COUNTER = 3  #: AnalogCounter, params ()
+    CART_PENDULUM = 4  #: CartPendulum, params ()
+    ROTARY_PENDULUM = 5  #: RotaryPendulum, params (_w0sq, _b)
+    TWO_LINK = 6  #: TwoLinkCore, params (J2, I3, c, k2, k3, g, L1, mu2, mu3, centrifugal)
+    BALL_BEAM_CART = 7  #: BallBeamCart, params (m5, g, _m3l3, I5, I3, _Ib, _F33)
+
+
+# Return codes of ``_native.Integrator.advance`` / ``.sample`` (the C enum of the same names).
+STATUS_OK = 0
+STATUS_ERROR_NOT_FINITE = 1  # the local error estimate is not finite
+STATUS_STEP_UNDERFLOW = 2  # the step size underflowed
+STATUS_STATE_NOT_FINITE = 3  # sample(): the state at the sample is not finite
+STATUS_DIVERGED = 4  # sample(): max |x_i| at the sample exceeds the divergence bound
+
+
+def _error_not_finite(t: float) -> PlantFault:
+    return PlantFault(f"integration failed near t = {t:.6g} s: the state is not finite")
+
+
+def _step_underflow(t: float) -> PlantFault:
+    return PlantFault(f"integration step size underflow at t = {t:.6g} s (stiff or divergent state)")
 
 
 @dataclass
@@ -111,6 +168,20 @@ class SampleIntegrator:
 
     def advance(self, t0: float, y0: NDArray, t1: float, u: NDArray, *, keep: bool = False) -> NDArray:
         """The state at ``t1`` from ``y0`` at ``t0`` with ``u`` held; ``keep`` stores the steps."""
+        if not t1 > t0:
+            # an empty interval: nothing to integrate, and no step size to learn from it
+            # (an initial step of 0 would be carried into the next interval and never grow)
+            self.steps = []
+            return np.array(y0, dtype=float)
+        try:
+            return self._advance(t0, y0, t1, u, keep)
+        except (ValueError, OverflowError) as exc:
+            # math.sin(inf) and friends in a model's scalar fast path: the state has blown up
+            if isinstance(exc, OverflowError) or "math domain" in str(exc):
+                raise _error_not_finite(t0) from None
+            raise
+
+    def _advance(self, t0: float, y0: NDArray, t1: float, u: NDArray, keep: bool) -> NDArray:
         rhs = self.rhs
         y = np.array(y0, dtype=float)
         t = float(t0)
@@ -145,7 +216,7 @@ class SampleIntegrator:
             else:
                 err = abs(h) * e5 / np.sqrt((e5 + 0.01 * e3) * n)
             if not np.isfinite(err):
-                raise PlantFault(f"integration failed near t = {t:.6g} s: the state is not finite")
+                raise _error_not_finite(t)
             if err <= 1.0:
                 if keep:
                     self.steps.append(StepRecord(t, t + h, y, y_new, K.copy()))
@@ -160,7 +231,7 @@ class SampleIntegrator:
             else:
                 h_abs *= max(_MIN_FACTOR, _SAFETY * err**_ERR_EXP)
                 if h_abs < 1e-12 * max(1.0, abs(t)):
-                    raise PlantFault(f"integration step size underflow at t = {t:.6g} s (stiff or divergent state)")
+                    raise _step_underflow(t)
         self.h = h_abs
         return y
 
@@ -182,13 +253,218 @@ class SampleIntegrator:
 
     def dense(self, u: NDArray) -> Callable[[float], NDArray]:
         """Dense output over the kept steps of the last interval."""
-        fun = self._fun(u)
-        pieces = [(s.t_old, s.t, s.dense(fun)) for s in self.steps]
+        return _dense_over(self.steps, self._fun(u))
 
-        def at(t: float) -> NDArray:
-            for t_old, t_new, p in pieces:
-                if t <= t_new:
-                    return p(t)
-            return pieces[-1][2](t)
 
-        return at
+def _dense_over(steps: Sequence[StepRecord], fun: Callable[[float, NDArray], NDArray]) -> Callable[[float], NDArray]:
+    """The piecewise interpolant of consecutive steps (the last piece extrapolates beyond them)."""
+    pieces = [(s.t_old, s.t, s.dense(fun)) for s in steps]
+
+    def at(t: float) -> NDArray:
+        for t_old, t_new, p in pieces:
+            if t <= t_new:
+                return p(t)
+        return pieces[-1][2](t)
+
+    return at
+
+
+def native_available() -> bool:
+    """True when the compiled core :mod:`dmdl.plants._native` was built and imports."""
+    return _native is not None
+
+
+def _defining_class(cls: type, attr: str) -> type:
+    return next(k for k in cls.__mro__ if attr in vars(k))
+
+
+def native_model(plant: Plant) -> tuple[int, tuple[float, ...]] | None:
+    """The plant's C model ``(model_id, params)``, or None if it must be integrated in Python.
+
+    None when the plant gives no ``_native_model``, and also when a subclass (or the instance)
+    overrides the Python dynamics below the class that declared the C model: the C code would
+    then integrate something other than what the plant's ``f`` says.
+    """
+    spec = plant._native_model()
+    if spec is None:
+        return None
+    owner = _defining_class(type(plant), "_native_model")
+    for attr in ("_f", "_f1", "rhs"):
+        if attr in getattr(plant, "__dict__", {}) or not issubclass(owner, _defining_class(type(plant), attr)):
+            return None
+    model_id, params = spec
+    return int(model_id), tuple(float(v) for v in params)
+
+
+def _bounds(u_max: ArrayLike, m: int) -> list[float]:
+    return np.broadcast_to(np.asarray(u_max, dtype=float), (m,)).tolist()
+
+
+class NativeIntegrator:
+    """:class:`SampleIntegrator` compiled: DOP853 over sample intervals on a C vector field.
+
+    The same public interface (``advance``, ``h``, ``steps``, ``n_evals``, ``dense``), the
+    same steps (their sizes to about 1e-9 relative: the error estimate cancels, so the order of
+    its sums shows) and the same faults, with the plant's vector field evaluated in C.
+    Build one with :meth:`for_plant`.  :attr:`sample` is the fused per-sample call that
+    :class:`~dmdl.plants.sim.SimBackend` uses: clip the input to ``u_max``, integrate keeping the
+    steps, check the result against ``divergence``; it returns a ``STATUS_*`` code.
+
+    Parameters
+    ----------
+    model_id, params : the C model and its parameter vector (see :class:`NativeModel`)
+    n, m : numbers of states and inputs
+    rtol, atol, max_step : as for :class:`SampleIntegrator`
+    u_max : input bounds applied by :attr:`sample` (None: none)
+    divergence : :attr:`sample` reports ``STATUS_DIVERGED`` beyond this ``max |x_i|``
+    """
+
+    def __init__(
+        self,
+        model_id: int,
+        params: Sequence[float],
+        n: int,
+        m: int,
+        *,
+        rtol: float = 1e-9,
+        atol: float = 1e-11,
+        max_step: float = np.inf,
+        u_max: ArrayLike | None = None,
+        divergence: float = np.inf,
+    ) -> None:
+        if _native is None:
+            raise RuntimeError("the compiled integrator dmdl.plants._native is not built")
+        bounds = None if u_max is None else _bounds(u_max, m)
+        self._c = _native.Integrator(int(model_id), tuple(params), n, m, rtol, atol, max_step, bounds, divergence)
+        self.model_id, self.params = int(model_id), self._c.params
+        self.n, self.m = n, m
+        #: ``sample(t0, t1, y, u, out) -> status``: one whole sample in one C call
+        self.sample: Callable[[float, float, NDArray, NDArray, NDArray], int] = self._c.sample
+        self._steps: list[StepRecord] = []
+        self._steps_of = -1  # the C call count the cached steps belong to
+
+    @classmethod
+    def for_plant(cls, plant: Plant, **kwargs: object) -> NativeIntegrator | None:
+        """The native integrator of ``plant``, or None (no extension, or no C model)."""
+        if _native is None:
+            return None
+        spec = native_model(plant)
+        if spec is None:
+            return None
+        return cls(spec[0], spec[1], plant.n_states, plant.n_inputs, **kwargs)  # type: ignore[arg-type]
+
+    # -- the SampleIntegrator interface ----------------------------------------------------
+
+    @property
+    def h(self) -> float | None:
+        """The step size carried into the next interval (None before the first one)."""
+        return self._c.h
+
+    @h.setter
+    def h(self, value: float | None) -> None:
+        self._c.h = value
+
+    @property
+    def n_evals(self) -> int:
+        """Evaluations of the vector field, counted as :class:`SampleIntegrator` counts them."""
+        return self._c.n_evals
+
+    @n_evals.setter
+    def n_evals(self, value: int) -> None:
+        self._c.n_evals = value
+
+    @property
+    def rtol(self) -> float:
+        return self._c.rtol
+
+    @rtol.setter
+    def rtol(self, value: float) -> None:
+        self._c.rtol = value
+
+    @property
+    def atol(self) -> float:
+        return self._c.atol
+
+    @atol.setter
+    def atol(self, value: float) -> None:
+        self._c.atol = value
+
+    @property
+    def max_step(self) -> float:
+        return self._c.max_step
+
+    @max_step.setter
+    def max_step(self, value: float) -> None:
+        self._c.max_step = value
+
+    @property
+    def u_max(self) -> tuple[float, ...]:
+        """The bounds :attr:`sample` clips the input to (inf: none)."""
+        return self._c.u_max
+
+    @u_max.setter
+    def u_max(self, value: ArrayLike | None) -> None:
+        self._c.u_max = None if value is None else _bounds(value, self.m)
+
+    @property
+    def divergence(self) -> float:
+        return self._c.divergence
+
+    @divergence.setter
+    def divergence(self, value: float) -> None:
+        self._c.divergence = value
+
+    @property
+    def last_u(self) -> NDArray:
+        """The clipped input of the last successful :attr:`sample`."""
+        return np.array(self._c.last_u)
+
+    def rhs(self, x: NDArray, u: NDArray) -> NDArray:
+        """The C vector field at one state and input."""
+        out = np.empty(self.n)
+        _native.rhs(self.model_id, self.params, np.ascontiguousarray(x, dtype=float),
+                    np.ascontiguousarray(u, dtype=float), out)
+        return out
+
+    def advance(self, t0: float, y0: NDArray, t1: float, u: NDArray, *, keep: bool = False) -> NDArray:
+        """The state at ``t1`` from ``y0`` at ``t0`` with ``u`` held; ``keep`` stores the steps."""
+        y = np.ascontiguousarray(y0, dtype=float)
+        u = np.ascontiguousarray(u, dtype=float)
+        out = np.empty(self.n)
+        status = self._c.advance(float(t0), float(t1), y, u, out, bool(keep))
+        if status:
+            raise self.fault(status)
+        return out
+
+    def fault(self, status: int) -> PlantFault:
+        """The :class:`PlantFault` of an integration status (as :class:`SampleIntegrator` raises it)."""
+        if status == STATUS_ERROR_NOT_FINITE:
+            return _error_not_finite(self._c.fault_t)
+        if status == STATUS_STEP_UNDERFLOW:
+            return _step_underflow(self._c.fault_t)
+        raise ValueError(f"not an integration fault status: {status!r}")
+
+    @property
+    def steps(self) -> list[StepRecord]:
+        """The accepted steps of the last interval (built from the C records on first access)."""
+        calls = self._c.calls
+        if self._steps_of != calls:
+            n, rows = self.n, _N_STAGES + 1
+            self._steps = [
+                StepRecord(t_old, t_new, np.frombuffer(y_old).copy(), np.frombuffer(y_new).copy(),
+                           np.frombuffer(K).reshape(rows, n).copy())
+                for t_old, t_new, y_old, y_new, K in self._c.kept()
+            ]
+            self._steps_of = calls
+        return self._steps
+
+    def dense(self, u: NDArray | None = None) -> Callable[[float], NDArray]:
+        """Dense output over the kept steps of the last interval (``u``: the held input,
+        by default that of the last :attr:`sample`)."""
+        u = self.last_u if u is None else np.ascontiguousarray(u, dtype=float)
+        rhs = self.rhs
+
+        def fun(t: float, y: NDArray) -> NDArray:
+            return rhs(y, u)
+
+        return _dense_over(self.steps, fun)

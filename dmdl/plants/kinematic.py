@@ -29,6 +29,11 @@ class DoubleIntegrator(Plant):
     def _jacobian(self, x, u):
         return np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]])
 
+    def _native_model(self):
+        from dmdl.plants.integrate import NativeModel
+
+        return NativeModel.DOUBLE_INTEGRATOR, ()
+
     def _equilibria(self):
         return {"rest": [0.0, 0.0]}
 
@@ -54,6 +59,11 @@ class Torus(Plant):
     def _jacobian(self, x, u):
         return np.zeros((2, 2)), np.eye(2)
 
+    def _native_model(self):
+        from dmdl.plants.integrate import NativeModel
+
+        return NativeModel.TORUS, ()
+
     def _equilibria(self):
         return {"origin": [0.0, 0.0]}
 
@@ -77,6 +87,11 @@ class AnalogCounter(Plant):
 
     def _jacobian(self, x, u):
         return np.array([[-2.0 * np.pi * np.cos(2.0 * np.pi * x[0])]]), np.array([[1.0]])
+
+    def _native_model(self):
+        from dmdl.plants.integrate import NativeModel
+
+        return NativeModel.COUNTER, ()
 
     def _equilibria(self):
         return {"zero": [0.0], "half": [0.5], "one": [1.0]}

@@ -40,5 +40,10 @@ class DampedPendulum(Plant):
         c = self.params["damping"]
         return np.array([[0.0, 1.0], [-np.cos(x[0]), -c]]), np.array([[0.0], [1.0]])
 
+    def _native_model(self):
+        from dmdl.plants.integrate import NativeModel
+
+        return NativeModel.PENDULUM, (self.params["damping"],)
+
     def _equilibria(self):
         return {"down": [0.0, 0.0], "up": [np.pi, 0.0]}

@@ -70,5 +70,10 @@ class RotaryPendulum(Plant):
         B = np.array([[0.0], [1.0], [0.0], [-self._b * np.cos(th2)]])
         return A, B
 
+    def _native_model(self):
+        from dmdl.plants.integrate import NativeModel
+
+        return NativeModel.ROTARY_PENDULUM, (self._w0sq, self._b)
+
     def _equilibria(self):
         return {"up": [0.0, 0.0, 0.0, 0.0], "down": [0.0, 0.0, np.pi, 0.0]}

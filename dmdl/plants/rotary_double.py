@@ -183,6 +183,16 @@ class TwoLinkPlant(Plant):
     def _jacobian(self, x, u):
         return self._core.jacobian(x, u)
 
+    def _native_model(self):
+        from dmdl.plants.integrate import NativeModel
+
+        k = self._core
+        if type(k) is not TwoLinkCore:  # a subclassed core may compute something else
+            return None
+        return NativeModel.TWO_LINK, (
+            k.J2, k.I3, k.c, k.k2, k.k3, k.g, k.L1, k.mu2, k.mu3, 1.0 if k.centrifugal else 0.0,
+        )
+
     def _equilibria(self):
         return dict(_LINK_EQUILIBRIA)
 

@@ -5,20 +5,41 @@ measured sample, ``step(u)`` applies ``u`` for one sample period and returns the
 ``stop`` brings the plant to its safe behaviour.  Between samples the model is integrated
 with error control (:class:`~dmdl.plants.integrate.SampleIntegrator`); the steps of the last
 interval are kept so that the executor can locate a guard's crossing in continuous time.
+
+When the compiled core is built and the plant has a C model, a whole sample (saturation,
+integration, the finiteness and divergence checks) is one call into
+:class:`~dmdl.plants.integrate.NativeIntegrator`; ``DMDL_NATIVE=0`` in the environment forces
+the pure-Python path.  Both give the same states to rounding and the same faults.
 """
 
 from __future__ import annotations
 
 __all__ = ["Backend", "SimBackend"]
 
+import os
 from collections.abc import Callable
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dmdl.errors import PlantFault
 from dmdl.plants.base import Plant
-from dmdl.plants.integrate import SampleIntegrator
+from dmdl.plants.integrate import (
+    STATUS_DIVERGED,
+    STATUS_STATE_NOT_FINITE,
+    NativeIntegrator,
+    SampleIntegrator,
+    native_available,
+)
+
+
+def _not_finite(t1: float) -> PlantFault:
+    return PlantFault(f"the simulated state is not finite at t = {t1:.4f} s")
+
+
+def _diverged(divergence: float, t1: float) -> PlantFault:
+    return PlantFault(f"the simulated state diverged (|x| > {divergence:g}) at t = {t1:.4f} s")
 
 
 class Backend:
@@ -51,9 +72,15 @@ class SimBackend(Backend):
         any region where it means anything)
     noise : standard deviation of additive measurement noise on every state (0 = exact)
     seed : seed of the noise generator
+    native : None (default) integrates with the compiled core when it is built and the plant
+        has a C model, unless the environment sets ``DMDL_NATIVE=0``; False always uses the
+        Python integrator; True requires the compiled one (ValueError if unavailable)
     """
 
     can_locate = True
+    #: which integrator runs the samples: "native" (compiled) or "python"
+    integrator_kind: Literal["native", "python"]
+    integrator: SampleIntegrator | NativeIntegrator
 
     def __init__(
         self,
@@ -66,19 +93,59 @@ class SimBackend(Backend):
         divergence: float = 1e6,
         noise: float = 0.0,
         seed: int | None = None,
+        native: bool | None = None,
     ) -> None:
         self.plant = plant
         self.rate_hz = float(rate_hz)
         self.dt = 1.0 / self.rate_hz
+        self._sample: Callable[[float, float, NDArray, NDArray, NDArray], int] | None = None
         self.u_max = plant.u_max if u_max is None else np.broadcast_to(np.asarray(u_max, float), plant.u_max.shape)
-        self.integrator = SampleIntegrator(plant.rhs(), rtol=rtol, atol=atol)
         self.divergence = divergence
+        required = bool(native)
+        if native is None:
+            native = os.environ.get("DMDL_NATIVE", "1").strip() != "0"
+        fast = None
+        if native:
+            fast = NativeIntegrator.for_plant(plant, rtol=rtol, atol=atol, u_max=self._u_max, divergence=divergence)
+            if fast is None and required:
+                why = ("the compiled integrator dmdl.plants._native is not built" if not native_available()
+                       else f"the plant {plant.name or type(plant).__name__} has no C model")
+                raise ValueError(f"native=True: {why}")
+        if fast is not None:
+            self.integrator, self.integrator_kind = fast, "native"
+            self._sample = fast.sample
+        else:
+            self.integrator, self.integrator_kind = SampleIntegrator(plant.rhs(), rtol=rtol, atol=atol), "python"
+        self._n = plant.n_states
         self.noise = noise
         self.rng = np.random.default_rng(seed)
         self.t = 0.0
         self.x = np.zeros(plant.n_states)
         self._u_last = np.zeros(plant.n_inputs)
         self.stopped = False
+
+    # the bounds live in the compiled integrator too: keep it in step when they are reassigned
+    @property
+    def u_max(self) -> NDArray:
+        """The input bound applied before integration, one per input."""
+        return self._u_max
+
+    @u_max.setter
+    def u_max(self, value: ArrayLike) -> None:
+        self._u_max = value  # type: ignore[assignment]
+        if self._sample is not None:
+            self.integrator.u_max = value  # type: ignore[assignment]
+
+    @property
+    def divergence(self) -> float:
+        """A state with any ``|x_i|`` beyond this is a fault."""
+        return self._divergence
+
+    @divergence.setter
+    def divergence(self, value: float) -> None:
+        self._divergence = value
+        if self._sample is not None:
+            self.integrator.divergence = value  # type: ignore[union-attr]
 
     def _measure(self) -> NDArray:
         if self.noise > 0:
@@ -91,19 +158,43 @@ class SimBackend(Backend):
         return self.t, self._measure()
 
     def step(self, u: NDArray) -> tuple[float, NDArray]:
+        sample = self._sample
+        if sample is not None:
+            # the compiled path: clip, integrate, check, all in one call
+            t1 = self.t + self.dt
+            x1 = np.empty(self._n)
+            try:
+                status = sample(self.t, t1, self.x, u, x1)
+            except TypeError:
+                # not a contiguous float64 array of n_inputs values: convert as below
+                u = np.asarray(u, dtype=float).reshape(self.plant.n_inputs)
+                status = sample(self.t, t1, np.ascontiguousarray(self.x, dtype=float), u, x1)
+            if status:
+                raise self._fault(status, t1)
+            self.t, self.x = t1, x1
+            return t1, self._measure()
         u = np.clip(np.asarray(u, dtype=float).reshape(self.plant.n_inputs), -self.u_max, self.u_max)
         t1 = self.t + self.dt
         x1 = self.integrator.advance(self.t, self.x, t1, u, keep=True)
         if not np.all(np.isfinite(x1)):
-            raise PlantFault(f"the simulated state is not finite at t = {t1:.4f} s")
+            raise _not_finite(t1)
         if np.max(np.abs(x1)) > self.divergence:
-            raise PlantFault(f"the simulated state diverged (|x| > {self.divergence:g}) at t = {t1:.4f} s")
+            raise _diverged(self.divergence, t1)
         self._u_last = u
         self.t, self.x = t1, x1
         return self.t, self._measure()
 
+    def _fault(self, status: int, t1: float) -> PlantFault:
+        if status == STATUS_STATE_NOT_FINITE:
+            return _not_finite(t1)
+        if status == STATUS_DIVERGED:
+            return _diverged(self.divergence, t1)
+        return self.integrator.fault(status)  # type: ignore[union-attr]
+
     def dense(self) -> Callable[[float], NDArray]:
         """The continuous state over the last sample interval."""
+        if self._sample is not None:
+            return self.integrator.dense(self.integrator.last_u)  # type: ignore[union-attr]
         return self.integrator.dense(self._u_last)
 
     def rewind(self, t: float, x: NDArray) -> None:

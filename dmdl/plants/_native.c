@@ -1,0 +1,1019 @@
+/*
+ * dmdl.plants._native: the compiled core of the simulated plant.
+ *
+ * One call of Integrator.sample() does what SimBackend.step does around the integration of one
+ * sample interval: saturate the held input, integrate xdot = f(x, u) from t0 to t1 with the
+ * error-controlled Dormand-Prince 8(5,3) pair, and check that the result is finite and inside
+ * the divergence bound.  It is a transcription of dmdl/plants/integrate.py::SampleIntegrator
+ * (same starting step, same acceptance test and error norm, same step-size factors 0.9/0.2/10,
+ * same exact landing on t1 and the same carry of the step size into the next interval), and the
+ * vector fields below are transcriptions of the Python models' _f1/_f, operation for operation,
+ * so that the two paths agree to rounding (tests/test_native.py checks both).
+ *
+ * Plain CPython C API and the buffer protocol: no numpy headers, nothing needed at build time
+ * beyond a C compiler.  States, inputs and outputs are C-contiguous float64 buffers.
+ */
+
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <structmember.h>
+
+#include <math.h>
+#include <string.h>
+
+/* ---------------------------------------------------------------------------------------- */
+/* the plant models                                                                         */
+/* ---------------------------------------------------------------------------------------- */
+
+/* Model ids: keep in sync with dmdl.plants.integrate.NativeModel (a test compares them). */
+enum {
+    MODEL_PENDULUM = 0,
+    MODEL_DOUBLE_INTEGRATOR = 1,
+    MODEL_TORUS = 2,
+    MODEL_COUNTER = 3,
+    MODEL_CART_PENDULUM = 4,
+    MODEL_ROTARY_PENDULUM = 5,
+    MODEL_TWO_LINK = 6,
+    MODEL_BALL_BEAM_CART = 7,
+    N_MODELS
+};
+
+#define MAX_PARAMS 16
+#define PI 3.141592653589793 /* == numpy.pi == math.pi */
+
+/* dx = f(x, u; p).  x, u and dx never alias. */
+typedef void (*rhs_fn)(const double *p, const double *x, const double *u, double *dx);
+
+/* DampedPendulum._f1, p = (damping,) */
+static void
+rhs_pendulum(const double *p, const double *x, const double *u, double *dx)
+{
+    const double th = x[0], thd = x[1];
+    dx[0] = thd;
+    dx[1] = -p[0] * thd - sin(th) + u[0];
+}
+
+/* DoubleIntegrator._f, p = () */
+static void
+rhs_double_integrator(const double *p, const double *x, const double *u, double *dx)
+{
+    (void)p;
+    dx[0] = x[1];
+    dx[1] = u[0];
+}
+
+/* Torus._f: u + 0 x (the 0 x keeps a non-finite state non-finite, as in numpy), p = () */
+static void
+rhs_torus(const double *p, const double *x, const double *u, double *dx)
+{
+    (void)p;
+    dx[0] = u[0] + 0.0 * x[0];
+    dx[1] = u[1] + 0.0 * x[1];
+}
+
+/* AnalogCounter._f: -sin(2 pi x) + u, p = () */
+static void
+rhs_counter(const double *p, const double *x, const double *u, double *dx)
+{
+    (void)p;
+    dx[0] = -sin(2.0 * PI * x[0]) + u[0];
+}
+
+/* CartPendulum._f1, p = () */
+static void
+rhs_cart_pendulum(const double *p, const double *x, const double *u, double *dx)
+{
+    (void)p;
+    const double v = u[0], th2 = x[2];
+    dx[0] = x[1];
+    dx[1] = v;
+    dx[2] = x[3];
+    dx[3] = sin(th2) + v * cos(th2);
+}
+
+/* RotaryPendulum._f1, p = (_w0sq, _b) */
+static void
+rhs_rotary_pendulum(const double *p, const double *x, const double *u, double *dx)
+{
+    const double w0sq = p[0], b = p[1];
+    const double th1d = x[1], th2 = x[2], v = u[0];
+    const double s = sin(th2), c = cos(th2);
+    dx[0] = th1d;
+    dx[1] = v;
+    dx[2] = x[3];
+    dx[3] = s * c * th1d * th1d + w0sq * s - v * b * c;
+}
+
+/* TwoLinkCore.f1 (rotary double pendulum, and the cart double pendulum without the
+ * centrifugal terms), p = (J2, I3, c, k2, k3, g, L1, mu2, mu3, centrifugal) */
+static void
+rhs_two_link(const double *p, const double *x, const double *u, double *dx)
+{
+    const double J2 = p[0], I3 = p[1], c = p[2], k2 = p[3], k3 = p[4], g = p[5], L1 = p[6];
+    const double mu2 = p[7], mu3 = p[8];
+    const int centrifugal = p[9] != 0.0;
+    const double w1 = x[1], q2 = x[2], w2 = x[3], q3 = x[4], w3 = x[5], v = u[0];
+    const double s2 = sin(q2), c2 = cos(q2), s3 = sin(q3), c3 = cos(q3);
+    const double sd = sin(q2 - q3), cd = cos(q2 - q3);
+    double r2 = -mu2 * w2 - c * w3 * w3 * sd + k2 * g * s2 - v * k2 * L1 * c2;
+    double r3 = -mu3 * w3 + c * w2 * w2 * sd + k3 * g * s3 - v * k3 * L1 * c3;
+    if (centrifugal) {
+        const double w1sq = w1 * w1;
+        r2 += (J2 * s2 * c2 + c * c2 * s3) * w1sq;
+        r3 += (I3 * s3 * c3 + c * s2 * c3) * w1sq;
+    }
+    const double m12 = c * cd;
+    const double det = J2 * I3 - m12 * m12;
+    dx[0] = w1;
+    dx[1] = v;
+    dx[2] = w2;
+    dx[3] = (I3 * r2 - m12 * r3) / det;
+    dx[4] = w3;
+    dx[5] = (J2 * r3 - m12 * r2) / det;
+}
+
+/* BallBeamCart._f, p = (m5, g, _m3l3, I5, I3, _Ib, _F33) */
+static void
+rhs_ball_beam_cart(const double *p, const double *x, const double *u, double *dx)
+{
+    const double m5 = p[0], g = p[1], m3l3 = p[2], I5 = p[3], I3 = p[4], Ib = p[5], F33 = p[6];
+    const double v = u[0];
+    const double x3 = x[2], w3 = x[3], x5 = x[4], w5 = x[5];
+    const double s3 = sin(x3), c3 = cos(x3);
+    /* rows 2 and 3 of (5.2): [F22 F23; F23 F33] [x3ddot; x5ddot] = u b - G - V */
+    const double r3 = v * (m5 * x5 * s3 + m3l3 * c3) - 2.0 * m5 * x5 * w3 * w5 + m3l3 * g * s3
+                      - m5 * g * x5 * c3;
+    const double r5 = -v * m5 * c3 + m5 * x5 * (w3 * w3) - m5 * g * s3;
+    const double F22 = m5 * (x5 * x5) + I5 + I3;
+    const double F23 = -Ib;
+    const double det = F22 * F33 - F23 * F23;
+    dx[0] = x[1];
+    dx[1] = v;
+    dx[2] = w3;
+    dx[3] = (F33 * r3 - F23 * r5) / det;
+    dx[4] = w5;
+    dx[5] = (F22 * r5 - F23 * r3) / det;
+}
+
+typedef struct {
+    const char *name;
+    rhs_fn f;
+    int n;        /* states */
+    int m;        /* inputs */
+    int n_params; /* length of the parameter vector */
+} ModelSpec;
+
+static const ModelSpec MODELS[N_MODELS] = {
+    [MODEL_PENDULUM] = {"pendulum", rhs_pendulum, 2, 1, 1},
+    [MODEL_DOUBLE_INTEGRATOR] = {"double_integrator", rhs_double_integrator, 2, 1, 0},
+    [MODEL_TORUS] = {"torus", rhs_torus, 2, 2, 0},
+    [MODEL_COUNTER] = {"counter", rhs_counter, 1, 1, 0},
+    [MODEL_CART_PENDULUM] = {"cart_pendulum", rhs_cart_pendulum, 4, 1, 0},
+    [MODEL_ROTARY_PENDULUM] = {"rotary_pendulum", rhs_rotary_pendulum, 4, 1, 2},
+    [MODEL_TWO_LINK] = {"two_link", rhs_two_link, 6, 1, 10},
+    [MODEL_BALL_BEAM_CART] = {"ball_beam_cart", rhs_ball_beam_cart, 6, 1, 7},
+};
+
+/* ---------------------------------------------------------------------------------------- */
+/* the Dormand-Prince 8(5,3) tableau                                                        */
+/* ---------------------------------------------------------------------------------------- */
+
+/* scipy's DOP853 (scipy.integrate._ivp.dop853_coefficients, after Hairer's dop853.f): the rows
+ * A[s, :s] of the 12 stages, the weights B, and the 5th- and 3rd-order error estimators E5, E3
+ * (13 entries: the last multiplies f at the new point).  Every number is repr() of scipy's
+ * float, so the tableau is bit-identical to the one the Python integrator uses. */
+#define N_STAGES 12
+static const double DOP_A[N_STAGES][N_STAGES] = {
+    /*  0 */ {0.0, 0.0, 0.0, 0.0,
+              0.0, 0.0, 0.0, 0.0,
+              0.0, 0.0, 0.0, 0.0},
+    /*  1 */ {0.05260015195876773, 0.0, 0.0, 0.0,
+              0.0, 0.0, 0.0, 0.0,
+              0.0, 0.0, 0.0, 0.0},
+    /*  2 */ {0.0197250569845379, 0.0591751709536137, 0.0, 0.0,
+              0.0, 0.0, 0.0, 0.0,
+              0.0, 0.0, 0.0, 0.0},
+    /*  3 */ {0.02958758547680685, 0.0, 0.08876275643042054, 0.0,
+              0.0, 0.0, 0.0, 0.0,
+              0.0, 0.0, 0.0, 0.0},
+    /*  4 */ {0.2413651341592667, 0.0, -0.8845494793282861, 0.924834003261792,
+              0.0, 0.0, 0.0, 0.0,
+              0.0, 0.0, 0.0, 0.0},
+    /*  5 */ {0.037037037037037035, 0.0, 0.0, 0.17082860872947386,
+              0.12546768756682242, 0.0, 0.0, 0.0,
+              0.0, 0.0, 0.0, 0.0},
+    /*  6 */ {0.037109375, 0.0, 0.0, 0.17025221101954405,
+              0.06021653898045596, -0.017578125, 0.0, 0.0,
+              0.0, 0.0, 0.0, 0.0},
+    /*  7 */ {0.03709200011850479, 0.0, 0.0, 0.17038392571223998,
+              0.10726203044637328, -0.015319437748624402, 0.008273789163814023, 0.0,
+              0.0, 0.0, 0.0, 0.0},
+    /*  8 */ {0.6241109587160757, 0.0, 0.0, -3.3608926294469414,
+              -0.868219346841726, 27.59209969944671, 20.154067550477894, -43.48988418106996,
+              0.0, 0.0, 0.0, 0.0},
+    /*  9 */ {0.47766253643826434, 0.0, 0.0, -2.4881146199716677,
+              -0.590290826836843, 21.230051448181193, 15.279233632882423, -33.28821096898486,
+              -0.020331201708508627, 0.0, 0.0, 0.0},
+    /* 10 */ {-0.9371424300859873, 0.0, 0.0, 5.186372428844064,
+              1.0914373489967295, -8.149787010746927, -18.52006565999696, 22.739487099350505,
+              2.4936055526796523, -3.0467644718982196, 0.0, 0.0},
+    /* 11 */ {2.273310147516538, 0.0, 0.0, -10.53449546673725,
+              -2.0008720582248625, -17.9589318631188, 27.94888452941996, -2.8589982771350235,
+              -8.87285693353063, 12.360567175794303, 0.6433927460157636, 0.0},
+};
+static const double DOP_B[N_STAGES] = {
+    0.054293734116568765, 0.0, 0.0, 0.0,
+    0.0, 4.450312892752409, 1.8915178993145003, -5.801203960010585,
+    0.3111643669578199, -0.1521609496625161, 0.20136540080403034, 0.04471061572777259};
+static const double DOP_E3[N_STAGES + 1] = {
+    -0.18980075407240762, 0.0, 0.0, 0.0,
+    0.0, 4.450312892752409, 1.8915178993145003, -5.801203960010585,
+    -0.4226823213237919, -0.1521609496625161, 0.20136540080403034, 0.02265179219836082,
+    0.0};
+static const double DOP_E5[N_STAGES + 1] = {
+    0.01312004499419488, 0.0, 0.0, 0.0,
+    0.0, -1.2251564463762044, -0.4957589496572502, 1.6643771824549864,
+    -0.35032884874997366, 0.3341791187130175, 0.08192320648511571, -0.022355307863886294,
+    0.0};
+
+#define ERR_EXP (-1.0 / 8.0) /* -1 / (error_estimator_order + 1) */
+#define SAFETY 0.9
+#define MIN_FACTOR 0.2
+#define MAX_FACTOR 10.0
+
+/* Python's min(a, b) and max(a, b) (the first argument wins ties and NaN comparisons), and
+ * numpy's maximum (NaN propagates): the Python integrator uses all three, and mirroring them
+ * keeps the native path identical on non-finite values too. */
+static inline double py_min(double a, double b) { return b < a ? b : a; }
+static inline double py_max(double a, double b) { return b > a ? b : a; }
+static inline double
+np_maximum(double a, double b)
+{
+    if (isnan(a)) return a;
+    if (isnan(b)) return b;
+    return a >= b ? a : b;
+}
+static inline double
+np_clip(double v, double lo, double hi)
+{
+    /* numpy.clip = minimum(maximum(v, lo), hi) */
+    double r = np_maximum(v, lo);
+    if (isnan(r)) return r;
+    if (isnan(hi)) return hi;
+    return r <= hi ? r : hi;
+}
+
+/* Status codes of advance() and sample(): mirrored by dmdl.plants.integrate. */
+enum {
+    STATUS_OK = 0,
+    STATUS_ERROR_NOT_FINITE = 1, /* the local error estimate is not finite */
+    STATUS_STEP_UNDERFLOW = 2,   /* the step size fell below 1e-12 max(1, |t|) */
+    STATUS_STATE_NOT_FINITE = 3, /* sample(): the state at t1 is not finite */
+    STATUS_DIVERGED = 4,         /* sample(): max |x_i| at t1 exceeds the divergence bound */
+};
+
+/* how many step attempts between two checks for a pending KeyboardInterrupt */
+#define SIGNAL_CHECK_EVERY 4096
+
+/* ---------------------------------------------------------------------------------------- */
+/* the Integrator type                                                                      */
+/* ---------------------------------------------------------------------------------------- */
+
+typedef struct {
+    PyObject_HEAD
+    int model;
+    rhs_fn f;
+    int n, m, n_params;
+    double params[MAX_PARAMS];
+    double rtol, atol, max_step;
+    double divergence; /* sample(): a state with max |x_i| beyond this is a fault */
+    double h;          /* the step size carried across intervals (valid when has_h) */
+    int has_h;
+    long long n_evals;
+    unsigned long long calls; /* advance()/sample() calls: lets Python cache kept steps */
+    double fault_t;           /* the time of the last integration fault */
+    /* workspace, one allocation sized at construction */
+    double *mem;
+    double *ya, *yb;  /* current and trial state (swapped on acceptance) */
+    double *fa, *fb;  /* f at the current point (fb: scratch for the swap) */
+    double *K;        /* stages, (N_STAGES + 1) x n, row-major */
+    double *ys;       /* stage argument */
+    double *scale;    /* error scale */
+    double *res;      /* sample(): the integrated state before its checks */
+    double *u_max;    /* m bounds (+inf: none) */
+    double *u_work;   /* sample(): the saturated input */
+    double *u_last;   /* sample(): the saturated input of the last successful sample */
+    /* the accepted steps of the last interval (keep): records of REC(n) doubles,
+     * (t_old, t, y_old[n], y[n], K[(N_STAGES + 1) n]) */
+    double *kept;
+    Py_ssize_t n_kept, cap_kept;
+} Integrator;
+
+#define REC(n) (2 + 2 * (Py_ssize_t)(n) + (N_STAGES + 1) * (Py_ssize_t)(n))
+
+/* A C-contiguous float64 buffer of exactly `count` values.  Every failure is a TypeError, so
+ * that the Python side can fall back to converting its argument with numpy. */
+static int
+get_f64(PyObject *obj, Py_buffer *view, Py_ssize_t count, int writable, const char *what)
+{
+    int flags = PyBUF_FORMAT | PyBUF_C_CONTIGUOUS | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, view, flags) < 0) {
+        PyErr_Clear();
+        PyErr_Format(PyExc_TypeError, "%s: expected a %sC-contiguous float64 buffer, got %.100s", what,
+                     writable ? "writable " : "", Py_TYPE(obj)->tp_name);
+        return -1;
+    }
+    const char *fmt = view->format;
+    int is_double = fmt != NULL && view->itemsize == 8
+                    && (strcmp(fmt, "d") == 0 || strcmp(fmt, "@d") == 0 || strcmp(fmt, "=d") == 0
+#if PY_LITTLE_ENDIAN
+                        || strcmp(fmt, "<d") == 0
+#else
+                        || strcmp(fmt, ">d") == 0
+#endif
+                       );
+    if (!is_double) {
+        PyErr_Format(PyExc_TypeError, "%s: expected float64 values, got format '%s'", what, fmt ? fmt : "B");
+        PyBuffer_Release(view);
+        return -1;
+    }
+    if (view->len != count * (Py_ssize_t)sizeof(double)) {
+        PyErr_Format(PyExc_TypeError, "%s: expected %zd float64 values, got %zd", what, count,
+                     view->len / (Py_ssize_t)sizeof(double));
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+/* A float argument: the exact-float fast path, then anything with __float__ / __index__. */
+static inline int
+get_double(PyObject *obj, double *out)
+{
+    if (PyFloat_CheckExact(obj)) {
+        *out = PyFloat_AS_DOUBLE(obj);
+        return 0;
+    }
+    double v = PyFloat_AsDouble(obj);
+    if (v == -1.0 && PyErr_Occurred()) return -1;
+    *out = v;
+    return 0;
+}
+
+/* Read a model's parameter vector (a sequence of floats) and check it against the model. */
+static int
+read_params(int model, PyObject *seq, double *params)
+{
+    if (model < 0 || model >= N_MODELS) {
+        PyErr_Format(PyExc_ValueError, "unknown native model id (known: 0 to %d)", N_MODELS - 1);
+        return -1;
+    }
+    PyObject *fast = PySequence_Fast(seq, "params: expected a sequence of floats");
+    if (fast == NULL) return -1;
+    Py_ssize_t k = PySequence_Fast_GET_SIZE(fast);
+    if (k != MODELS[model].n_params) {
+        PyErr_Format(PyExc_ValueError, "native model %s takes %d parameters, got %zd", MODELS[model].name,
+                     MODELS[model].n_params, k);
+        Py_DECREF(fast);
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < k; i++) {
+        if (get_double(PySequence_Fast_GET_ITEM(fast, i), &params[i]) < 0) {
+            Py_DECREF(fast);
+            return -1;
+        }
+    }
+    Py_DECREF(fast);
+    return 0;
+}
+
+/* SampleIntegrator._initial_step: Hairer-Norsett-Wanner's starting step (scipy's
+ * select_initial_step).  Uses ys and K's second row as scratch. */
+static double
+initial_step(Integrator *self, const double *y, const double *f, const double *u, double span)
+{
+    const int n = self->n;
+    double *scale = self->scale, *y1 = self->ys, *f1 = self->K + n;
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0;
+    for (int i = 0; i < n; i++) {
+        scale[i] = self->atol + fabs(y[i]) * self->rtol;
+        const double a = y[i] / scale[i], b = f[i] / scale[i];
+        s0 += a * a;
+        s1 += b * b;
+    }
+    const double rn = sqrt((double)n);
+    const double d0 = sqrt(s0) / rn, d1 = sqrt(s1) / rn;
+    double h0 = (d0 < 1e-5 || d1 < 1e-5) ? 1e-6 : 0.01 * d0 / d1;
+    h0 = py_min(h0, span);
+    for (int i = 0; i < n; i++) y1[i] = y[i] + h0 * f[i];
+    self->f(self->params, y1, u, f1);
+    for (int i = 0; i < n; i++) {
+        const double d = (f1[i] - f[i]) / scale[i];
+        s2 += d * d;
+    }
+    const double d2 = sqrt(s2) / rn / h0;
+    double h1;
+    if (d1 <= 1e-15 && d2 <= 1e-15)
+        h1 = py_max(1e-6, h0 * 1e-3);
+    else
+        h1 = pow(0.01 / py_max(d1, d2), 1.0 / 8);
+    return py_min(py_min(100 * h0, h1), span);
+}
+
+/* Append one accepted step to the kept steps; -1 with MemoryError set on failure. */
+static int
+keep_step(Integrator *self, double t_old, double t_new, const double *y_old, const double *y_new)
+{
+    const int n = self->n;
+    const Py_ssize_t rec = REC(n);
+    if (self->n_kept == self->cap_kept) {
+        Py_ssize_t cap = self->cap_kept ? 2 * self->cap_kept : 8;
+        double *p = PyMem_Realloc(self->kept, (size_t)(cap * rec) * sizeof(double));
+        if (p == NULL) {
+            PyErr_NoMemory();
+            return -1;
+        }
+        self->kept = p;
+        self->cap_kept = cap;
+    }
+    double *r = self->kept + self->n_kept * rec;
+    r[0] = t_old;
+    r[1] = t_new;
+    memcpy(r + 2, y_old, (size_t)n * sizeof(double));
+    memcpy(r + 2 + n, y_new, (size_t)n * sizeof(double));
+    memcpy(r + 2 + 2 * n, self->K, (size_t)((N_STAGES + 1) * n) * sizeof(double));
+    self->n_kept++;
+    return 0;
+}
+
+/* SampleIntegrator.advance: the state at t1 from y0 at t0 with u held, into out.
+ * Returns a status (>= 0), or -1 with a Python exception set.  out is written on success only
+ * and may alias y0. */
+static int
+integrate(Integrator *self, double t0, double t1, const double *y0, const double *u, int keep, double *out)
+{
+    const int n = self->n;
+    const rhs_fn f = self->f;
+    const double *p = self->params;
+    const double rtol = self->rtol, atol = self->atol;
+    double *y = self->ya, *y_new = self->yb, *fy = self->fa, *f_new = self->fb;
+    double *K = self->K, *ys = self->ys;
+    double t = t0;
+    long attempts = 0;
+
+    self->calls++;
+    self->n_kept = 0;
+    if (!(t1 > t0)) {
+        /* an empty interval: nothing to integrate and no step size to learn (as in Python) */
+        memmove(out, y0, (size_t)n * sizeof(double));
+        return STATUS_OK;
+    }
+    memcpy(y, y0, (size_t)n * sizeof(double));
+    f(p, y, u, fy);
+    self->n_evals += 1;
+    const double span = t1 - t;
+    if (!self->has_h) {
+        self->h = initial_step(self, y, fy, u, span);
+        self->has_h = 1;
+    }
+    const double h_cap = span > 0 ? py_min(self->max_step, 4.0 * span) : self->max_step;
+    double h_abs = py_min(self->h, h_cap);
+
+    while (t < t1) {
+        const int last = t + h_abs >= t1 - 1e-14 * py_max(1.0, fabs(t1));
+        const double h = last ? (t1 - t) : h_abs;
+        /* one Dormand-Prince 8(5,3) step: K[s] = f(y + h sum_j A[s][j] K[j]) */
+        memcpy(K, fy, (size_t)n * sizeof(double));
+        for (int s = 1; s < N_STAGES; s++) {
+            const double *a = DOP_A[s];
+            for (int i = 0; i < n; i++) {
+                double acc = 0.0;
+                for (int j = 0; j < s; j++) acc += a[j] * K[j * n + i];
+                ys[i] = y[i] + h * acc;
+            }
+            f(p, ys, u, K + s * n);
+        }
+        for (int i = 0; i < n; i++) {
+            double acc = 0.0;
+            for (int j = 0; j < N_STAGES; j++) acc += DOP_B[j] * K[j * n + i];
+            y_new[i] = y[i] + h * acc;
+        }
+        f(p, y_new, u, f_new);
+        memcpy(K + N_STAGES * n, f_new, (size_t)n * sizeof(double));
+        self->n_evals += N_STAGES;
+        /* the error norm of scipy's DOP853: |h| e5 / sqrt((e5 + 0.01 e3) n) */
+        double e5 = 0.0, e3 = 0.0;
+        for (int i = 0; i < n; i++) {
+            const double sc = atol + np_maximum(fabs(y[i]), fabs(y_new[i])) * rtol;
+            double a5 = 0.0, a3 = 0.0;
+            for (int j = 0; j <= N_STAGES; j++) {
+                a5 += DOP_E5[j] * K[j * n + i];
+                a3 += DOP_E3[j] * K[j * n + i];
+            }
+            a5 /= sc;
+            a3 /= sc;
+            e5 += a5 * a5;
+            e3 += a3 * a3;
+        }
+        double err;
+        if (e5 == 0.0 && e3 == 0.0)
+            err = 0.0;
+        else
+            err = fabs(h) * e5 / sqrt((e5 + 0.01 * e3) * n);
+        if (!isfinite(err)) {
+            self->fault_t = t;
+            return STATUS_ERROR_NOT_FINITE;
+        }
+        if (err <= 1.0) {
+            if (keep && keep_step(self, t, t + h, y, y_new) < 0) return -1;
+            const double factor = err == 0 ? MAX_FACTOR : py_min(MAX_FACTOR, SAFETY * pow(err, ERR_EXP));
+            if (!last)
+                h_abs = py_min(h_abs * factor, h_cap);
+            else if (err > 0)
+                /* carry the natural step into the next interval, not the clipped one */
+                h_abs = py_min(py_max(h_abs, h) * factor, h_cap);
+            t = last ? t1 : t + h;
+            double *tmp = y;
+            y = y_new;
+            y_new = tmp;
+            tmp = fy;
+            fy = f_new;
+            f_new = tmp;
+        }
+        else {
+            h_abs *= py_max(MIN_FACTOR, SAFETY * pow(err, ERR_EXP));
+            if (h_abs < 1e-12 * py_max(1.0, fabs(t))) {
+                self->fault_t = t;
+                return STATUS_STEP_UNDERFLOW;
+            }
+        }
+        /* a step size that never grows (h set to 0 by hand) would spin forever: stay
+         * interruptible, as the Python loop is */
+        if (++attempts % SIGNAL_CHECK_EVERY == 0 && PyErr_CheckSignals() < 0) return -1;
+    }
+    self->h = h_abs;
+    memcpy(out, y, (size_t)n * sizeof(double));
+    return STATUS_OK;
+}
+
+static void
+Integrator_dealloc(Integrator *self)
+{
+    PyMem_Free(self->mem);
+    PyMem_Free(self->kept);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+static int
+set_u_max(Integrator *self, PyObject *value)
+{
+    if (value == NULL || value == Py_None) {
+        for (int i = 0; i < self->m; i++) self->u_max[i] = INFINITY;
+        return 0;
+    }
+    PyObject *fast = PySequence_Fast(value, "u_max: expected None or a sequence of floats");
+    if (fast == NULL) return -1;
+    if (PySequence_Fast_GET_SIZE(fast) != self->m) {
+        PyErr_Format(PyExc_ValueError, "u_max: expected %d bounds, got %zd", self->m, PySequence_Fast_GET_SIZE(fast));
+        Py_DECREF(fast);
+        return -1;
+    }
+    double b[MAX_PARAMS];
+    for (int i = 0; i < self->m; i++) {
+        if (get_double(PySequence_Fast_GET_ITEM(fast, i), &b[i]) < 0) {
+            Py_DECREF(fast);
+            return -1;
+        }
+    }
+    Py_DECREF(fast);
+    memcpy(self->u_max, b, (size_t)self->m * sizeof(double));
+    return 0;
+}
+
+static PyObject *
+Integrator_new(PyTypeObject *type, PyObject *args, PyObject *kwds)
+{
+    static char *kwlist[] = {"model_id", "params", "n", "m", "rtol", "atol", "max_step", "u_max", "divergence", NULL};
+    int model, n, m;
+    PyObject *params, *u_max = Py_None;
+    double rtol = 1e-9, atol = 1e-11, max_step = INFINITY, divergence = INFINITY;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iOii|dddOd:Integrator", kwlist, &model, &params, &n, &m, &rtol,
+                                     &atol, &max_step, &u_max, &divergence))
+        return NULL;
+    double pv[MAX_PARAMS];
+    if (read_params(model, params, pv) < 0) return NULL;
+    const ModelSpec *spec = &MODELS[model];
+    if (n != spec->n || m != spec->m) {
+        PyErr_Format(PyExc_ValueError, "native model %s has %d states and %d inputs, got n = %d, m = %d", spec->name,
+                     spec->n, spec->m, n, m);
+        return NULL;
+    }
+    Integrator *self = (Integrator *)type->tp_alloc(type, 0);
+    if (self == NULL) return NULL;
+    self->model = model;
+    self->f = spec->f;
+    self->n = n;
+    self->m = m;
+    self->n_params = spec->n_params;
+    memcpy(self->params, pv, sizeof pv);
+    self->rtol = rtol;
+    self->atol = atol;
+    self->max_step = max_step;
+    self->divergence = divergence;
+    self->has_h = 0;
+    self->h = 0.0;
+    self->n_evals = 0;
+    self->calls = 0;
+    self->fault_t = NAN;
+    self->kept = NULL;
+    self->n_kept = self->cap_kept = 0;
+    /* ya yb fa fb ys scale res: 7 n; K: 13 n; u_max u_work u_last: 3 m */
+    const size_t total = (size_t)(7 * n + (N_STAGES + 1) * n + 3 * m);
+    self->mem = PyMem_Calloc(total, sizeof(double));
+    if (self->mem == NULL) {
+        Py_DECREF(self);
+        return PyErr_NoMemory();
+    }
+    double *w = self->mem;
+    self->ya = w; w += n;
+    self->yb = w; w += n;
+    self->fa = w; w += n;
+    self->fb = w; w += n;
+    self->ys = w; w += n;
+    self->scale = w; w += n;
+    self->res = w; w += n;
+    self->K = w; w += (N_STAGES + 1) * n;
+    self->u_max = w; w += m;
+    self->u_work = w; w += m;
+    self->u_last = w;
+    if (set_u_max(self, u_max) < 0) {
+        Py_DECREF(self);
+        return NULL;
+    }
+    return (PyObject *)self;
+}
+
+/* the five leading arguments of advance() and sample(): t0, t1, y, u, out */
+typedef struct {
+    double t0, t1;
+    Py_buffer y, u, out;
+} CallArgs;
+
+static int
+parse_call(Integrator *self, PyObject *const *args, CallArgs *a)
+{
+    if (get_double(args[0], &a->t0) < 0 || get_double(args[1], &a->t1) < 0) return -1;
+    if (get_f64(args[2], &a->y, self->n, 0, "y") < 0) return -1;
+    if (get_f64(args[3], &a->u, self->m, 0, "u") < 0) {
+        PyBuffer_Release(&a->y);
+        return -1;
+    }
+    if (get_f64(args[4], &a->out, self->n, 1, "out") < 0) {
+        PyBuffer_Release(&a->y);
+        PyBuffer_Release(&a->u);
+        return -1;
+    }
+    return 0;
+}
+
+static void
+release_call(CallArgs *a)
+{
+    PyBuffer_Release(&a->y);
+    PyBuffer_Release(&a->u);
+    PyBuffer_Release(&a->out);
+}
+
+PyDoc_STRVAR(advance_doc,
+"advance(t0, t1, y, u, out, keep) -> int\n\n"
+"Integrate from state y at t0 to t1 with the input u held; the state at t1 goes into out\n"
+"(written on success only).  y, u, out: C-contiguous float64 buffers of n, m, n values.\n"
+"keep: store the accepted steps (see kept()).  Returns 0, STATUS_ERROR_NOT_FINITE or\n"
+"STATUS_STEP_UNDERFLOW (the time is then fault_t).");
+
+static PyObject *
+Integrator_advance(Integrator *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 6) {
+        PyErr_Format(PyExc_TypeError, "advance() takes 6 arguments (t0, t1, y, u, out, keep), got %zd", nargs);
+        return NULL;
+    }
+    int keep = PyObject_IsTrue(args[5]);
+    if (keep < 0) return NULL;
+    CallArgs a;
+    if (parse_call(self, args, &a) < 0) return NULL;
+    int st = integrate(self, a.t0, a.t1, (const double *)a.y.buf, (const double *)a.u.buf, keep,
+                       (double *)a.out.buf);
+    release_call(&a);
+    if (st < 0) return NULL;
+    return PyLong_FromLong(st);
+}
+
+PyDoc_STRVAR(sample_doc,
+"sample(t0, t1, y, u, out) -> int\n\n"
+"One sample of the simulated backend: clip u to [-u_max, u_max], integrate from y at t0 to\n"
+"t1 keeping the steps, and check that the state at t1 is finite and that max |x_i| does not\n"
+"exceed divergence.  The state goes into out and the clipped input becomes last_u, both on\n"
+"success only.  Returns 0 or one of the STATUS_* codes.");
+
+static PyObject *
+Integrator_sample(Integrator *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 5) {
+        PyErr_Format(PyExc_TypeError, "sample() takes 5 arguments (t0, t1, y, u, out), got %zd", nargs);
+        return NULL;
+    }
+    CallArgs a;
+    if (parse_call(self, args, &a) < 0) return NULL;
+    const int n = self->n, m = self->m;
+    const double *u = (const double *)a.u.buf;
+    for (int i = 0; i < m; i++) self->u_work[i] = np_clip(u[i], -self->u_max[i], self->u_max[i]);
+    int st = integrate(self, a.t0, a.t1, (const double *)a.y.buf, self->u_work, 1, self->res);
+    if (st == STATUS_OK) {
+        const double *x = self->res;
+        double big = 0.0;
+        for (int i = 0; i < n; i++) {
+            if (!isfinite(x[i])) {
+                st = STATUS_STATE_NOT_FINITE;
+                break;
+            }
+            if (fabs(x[i]) > big) big = fabs(x[i]);
+        }
+        if (st == STATUS_OK && big > self->divergence) st = STATUS_DIVERGED;
+        if (st == STATUS_OK) {
+            memcpy(a.out.buf, x, (size_t)n * sizeof(double));
+            memcpy(self->u_last, self->u_work, (size_t)m * sizeof(double));
+        }
+    }
+    release_call(&a);
+    if (st < 0) return NULL;
+    return PyLong_FromLong(st);
+}
+
+PyDoc_STRVAR(kept_doc,
+"kept() -> tuple\n\n"
+"The accepted steps of the last interval (when it was integrated with keep), each as\n"
+"(t_old, t, y_old, y, K): floats, then bytes of n, n and 13 x n float64 (K row-major,\n"
+"the 12 stages and f at the new point).");
+
+static PyObject *
+Integrator_kept(Integrator *self, PyObject *Py_UNUSED(ignored))
+{
+    const int n = self->n;
+    const Py_ssize_t rec = REC(n);
+    PyObject *out = PyTuple_New(self->n_kept);
+    if (out == NULL) return NULL;
+    for (Py_ssize_t k = 0; k < self->n_kept; k++) {
+        const double *r = self->kept + k * rec;
+        PyObject *item = Py_BuildValue("(ddy#y#y#)", r[0], r[1], (const char *)(r + 2),
+                                       (Py_ssize_t)(n * sizeof(double)), (const char *)(r + 2 + n),
+                                       (Py_ssize_t)(n * sizeof(double)), (const char *)(r + 2 + 2 * n),
+                                       (Py_ssize_t)((N_STAGES + 1) * n * sizeof(double)));
+        if (item == NULL) {
+            Py_DECREF(out);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(out, k, item);
+    }
+    return out;
+}
+
+static PyObject *
+doubles_tuple(const double *v, int k)
+{
+    PyObject *t = PyTuple_New(k);
+    if (t == NULL) return NULL;
+    for (int i = 0; i < k; i++) {
+        PyObject *x = PyFloat_FromDouble(v[i]);
+        if (x == NULL) {
+            Py_DECREF(t);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(t, i, x);
+    }
+    return t;
+}
+
+static PyObject *
+Integrator_get_h(Integrator *self, void *Py_UNUSED(closure))
+{
+    if (!self->has_h) Py_RETURN_NONE;
+    return PyFloat_FromDouble(self->h);
+}
+
+static int
+Integrator_set_h(Integrator *self, PyObject *value, void *Py_UNUSED(closure))
+{
+    if (value == NULL || value == Py_None) {
+        self->has_h = 0;
+        return 0;
+    }
+    double h;
+    if (get_double(value, &h) < 0) return -1;
+    self->h = h;
+    self->has_h = 1;
+    return 0;
+}
+
+static PyObject *
+Integrator_get_n_evals(Integrator *self, void *Py_UNUSED(closure))
+{
+    return PyLong_FromLongLong(self->n_evals);
+}
+
+static int
+Integrator_set_n_evals(Integrator *self, PyObject *value, void *Py_UNUSED(closure))
+{
+    if (value == NULL) {
+        PyErr_SetString(PyExc_AttributeError, "n_evals cannot be deleted");
+        return -1;
+    }
+    long long v = PyLong_AsLongLong(value);
+    if (v == -1 && PyErr_Occurred()) return -1;
+    self->n_evals = v;
+    return 0;
+}
+
+static PyObject *
+Integrator_get_calls(Integrator *self, void *Py_UNUSED(closure))
+{
+    return PyLong_FromUnsignedLongLong(self->calls);
+}
+
+static PyObject *
+Integrator_get_fault_t(Integrator *self, void *Py_UNUSED(closure))
+{
+    return PyFloat_FromDouble(self->fault_t);
+}
+
+static PyObject *
+Integrator_get_last_u(Integrator *self, void *Py_UNUSED(closure))
+{
+    return doubles_tuple(self->u_last, self->m);
+}
+
+static PyObject *
+Integrator_get_u_max(Integrator *self, void *Py_UNUSED(closure))
+{
+    return doubles_tuple(self->u_max, self->m);
+}
+
+static int
+Integrator_set_u_max(Integrator *self, PyObject *value, void *Py_UNUSED(closure))
+{
+    return set_u_max(self, value);
+}
+
+static PyObject *
+Integrator_get_params(Integrator *self, void *Py_UNUSED(closure))
+{
+    return doubles_tuple(self->params, self->n_params);
+}
+
+static PyGetSetDef Integrator_getset[] = {
+    {"h", (getter)Integrator_get_h, (setter)Integrator_set_h,
+     "the step size carried into the next interval (None before the first call)", NULL},
+    {"n_evals", (getter)Integrator_get_n_evals, (setter)Integrator_set_n_evals,
+     "evaluations of f, counted as SampleIntegrator counts them", NULL},
+    {"calls", (getter)Integrator_get_calls, NULL, "number of advance()/sample() calls so far", NULL},
+    {"fault_t", (getter)Integrator_get_fault_t, NULL, "the time of the last integration fault", NULL},
+    {"last_u", (getter)Integrator_get_last_u, NULL, "the clipped input of the last successful sample()", NULL},
+    {"u_max", (getter)Integrator_get_u_max, (setter)Integrator_set_u_max,
+     "the input bounds of sample() (inf: none; set None to remove)", NULL},
+    {"params", (getter)Integrator_get_params, NULL, "the model's parameter vector", NULL},
+    {NULL},
+};
+
+static PyMemberDef Integrator_members[] = {
+    {"model_id", T_INT, offsetof(Integrator, model), READONLY, "the native model id"},
+    {"n", T_INT, offsetof(Integrator, n), READONLY, "number of states"},
+    {"m", T_INT, offsetof(Integrator, m), READONLY, "number of inputs"},
+    {"rtol", T_DOUBLE, offsetof(Integrator, rtol), 0, "relative tolerance"},
+    {"atol", T_DOUBLE, offsetof(Integrator, atol), 0, "absolute tolerance"},
+    {"max_step", T_DOUBLE, offsetof(Integrator, max_step), 0, "largest internal step (s)"},
+    {"divergence", T_DOUBLE, offsetof(Integrator, divergence), 0,
+     "sample(): max |x_i| beyond this is STATUS_DIVERGED"},
+    {NULL},
+};
+
+static PyMethodDef Integrator_methods[] = {
+    {"advance", (PyCFunction)(void (*)(void))Integrator_advance, METH_FASTCALL, advance_doc},
+    {"sample", (PyCFunction)(void (*)(void))Integrator_sample, METH_FASTCALL, sample_doc},
+    {"kept", (PyCFunction)Integrator_kept, METH_NOARGS, kept_doc},
+    {NULL},
+};
+
+PyDoc_STRVAR(Integrator_doc,
+"Integrator(model_id, params, n, m, rtol=1e-9, atol=1e-11, max_step=inf, u_max=None, divergence=inf)\n\n"
+"DOP853 over sample intervals with the input held, for one native plant model: the compiled\n"
+"twin of dmdl.plants.integrate.SampleIntegrator.");
+
+static PyTypeObject IntegratorType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "dmdl.plants._native.Integrator",
+    .tp_basicsize = sizeof(Integrator),
+    .tp_dealloc = (destructor)Integrator_dealloc,
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = Integrator_doc,
+    .tp_methods = Integrator_methods,
+    .tp_members = Integrator_members,
+    .tp_getset = Integrator_getset,
+    .tp_new = Integrator_new,
+};
+
+/* ---------------------------------------------------------------------------------------- */
+/* module                                                                                   */
+/* ---------------------------------------------------------------------------------------- */
+
+PyDoc_STRVAR(rhs_doc,
+"rhs(model_id, params, x, u, out) -> None\n\n"
+"Evaluate the native model's vector field f(x, u) into out (float64 buffers of n, m, n).");
+
+static PyObject *
+native_rhs(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 5) {
+        PyErr_Format(PyExc_TypeError, "rhs() takes 5 arguments (model_id, params, x, u, out), got %zd", nargs);
+        return NULL;
+    }
+    long id = PyLong_AsLong(args[0]);
+    if (id == -1 && PyErr_Occurred()) return NULL;
+    const int model = (id < 0 || id >= N_MODELS) ? -1 : (int)id;
+    double p[MAX_PARAMS];
+    if (read_params(model, args[1], p) < 0) return NULL;
+    const ModelSpec *spec = &MODELS[model];
+    Py_buffer x, u, out;
+    if (get_f64(args[2], &x, spec->n, 0, "x") < 0) return NULL;
+    if (get_f64(args[3], &u, spec->m, 0, "u") < 0) {
+        PyBuffer_Release(&x);
+        return NULL;
+    }
+    if (get_f64(args[4], &out, spec->n, 1, "out") < 0) {
+        PyBuffer_Release(&x);
+        PyBuffer_Release(&u);
+        return NULL;
+    }
+    double dx[16];
+    spec->f(p, (const double *)x.buf, (const double *)u.buf, dx); /* out may alias x */
+    memcpy(out.buf, dx, (size_t)spec->n * sizeof(double));
+    PyBuffer_Release(&x);
+    PyBuffer_Release(&u);
+    PyBuffer_Release(&out);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef native_methods[] = {
+    {"rhs", (PyCFunction)(void (*)(void))native_rhs, METH_FASTCALL, rhs_doc},
+    {NULL},
+};
+
+PyDoc_STRVAR(module_doc,
+"The compiled core of the simulated plant: DOP853 with the plant models' vector fields in C.\n\n"
+"MODELS maps a model name to (model_id, n, m, n_params); the STATUS_* constants are the\n"
+"return codes of Integrator.advance() and Integrator.sample().");
+
+static struct PyModuleDef native_module = {
+    PyModuleDef_HEAD_INIT,
+    .m_name = "dmdl.plants._native",
+    .m_doc = module_doc,
+    .m_size = -1,
+    .m_methods = native_methods,
+};
+
+PyMODINIT_FUNC
+PyInit__native(void)
+{
+    if (PyType_Ready(&IntegratorType) < 0) return NULL;
+    PyObject *mod = PyModule_Create(&native_module);
+    if (mod == NULL) return NULL;
+    Py_INCREF(&IntegratorType);
+    if (PyModule_AddObject(mod, "Integrator", (PyObject *)&IntegratorType) < 0) {
+        Py_DECREF(&IntegratorType);
+        goto fail;
+    }
+    PyObject *models = PyDict_New();
+    if (models == NULL) goto fail;
+    for (int k = 0; k < N_MODELS; k++) {
+        PyObject *v = Py_BuildValue("(iiii)", k, MODELS[k].n, MODELS[k].m, MODELS[k].n_params);
+        if (v == NULL || PyDict_SetItemString(models, MODELS[k].name, v) < 0) {
+            Py_XDECREF(v);
+            Py_DECREF(models);
+            goto fail;
+        }
+        Py_DECREF(v);
+    }
+    if (PyModule_AddObject(mod, "MODELS", models) < 0) {
+        Py_DECREF(models);
+        goto fail;
+    }
+    if (PyModule_AddIntConstant(mod, "STATUS_OK", STATUS_OK) < 0
+        || PyModule_AddIntConstant(mod, "STATUS_ERROR_NOT_FINITE", STATUS_ERROR_NOT_FINITE) < 0
+        || PyModule_AddIntConstant(mod, "STATUS_STEP_UNDERFLOW", STATUS_STEP_UNDERFLOW) < 0
+        || PyModule_AddIntConstant(mod, "STATUS_STATE_NOT_FINITE", STATUS_STATE_NOT_FINITE) < 0
+        || PyModule_AddIntConstant(mod, "STATUS_DIVERGED", STATUS_DIVERGED) < 0)
+        goto fail;
+    return mod;
+fail:
+    Py_DECREF(mod);
+    return NULL;
+}

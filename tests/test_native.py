@@ -1,0 +1,474 @@
+"""The compiled core (dmdl.plants._native) against the pure-Python integrator and models.
+
+The C vector fields must equal the Python ones, and the C integrator must take the same steps
+as :class:`SampleIntegrator` and fault with the same messages; the simulated backend picks the
+compiled path by itself and ``DMDL_NATIVE=0`` turns it off.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+import pytest
+from scipy.linalg import solve_continuous_are
+
+from dmdl.errors import PlantFault
+from dmdl.plants import load, names
+from dmdl.plants.base import Plant
+from dmdl.plants.integrate import (
+    STATUS_DIVERGED,
+    STATUS_ERROR_NOT_FINITE,
+    STATUS_OK,
+    STATUS_STATE_NOT_FINITE,
+    STATUS_STEP_UNDERFLOW,
+    NativeIntegrator,
+    NativeModel,
+    SampleIntegrator,
+    native_model,
+)
+from dmdl.plants.kinematic import DoubleIntegrator
+from dmdl.plants.sim import SimBackend
+
+_native = pytest.importorskip("dmdl.plants._native", reason="the C extension is not built")
+
+PLANTS = names()
+
+
+def random_states(plant: Plant, rng: np.random.Generator, count: int) -> np.ndarray:
+    """States spread over several turns of every angle, moderate rates and positions."""
+    x = rng.normal(0.0, 2.0, (count, plant.n_states))
+    x[:, plant.angle_mask] = rng.uniform(-3 * math.pi, 3 * math.pi, (count, int(plant.angle_mask.sum())))
+    return x
+
+
+def c_rhs(plant: Plant, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    model_id, params = native_model(plant)
+    out = np.empty(plant.n_states)
+    _native.rhs(model_id, params, np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(u, dtype=float), out)
+    return out
+
+
+# -- the tables agree ----------------------------------------------------------------------
+
+
+def test_model_ids_and_status_codes_match_the_extension():
+    by_id = {v[0]: name for name, v in _native.MODELS.items()}
+    assert sorted(by_id) == sorted(int(m) for m in NativeModel)
+    for m in NativeModel:
+        assert by_id[int(m)] == m.name.lower()
+    assert (STATUS_OK, STATUS_ERROR_NOT_FINITE, STATUS_STEP_UNDERFLOW, STATUS_STATE_NOT_FINITE, STATUS_DIVERGED) == (
+        _native.STATUS_OK, _native.STATUS_ERROR_NOT_FINITE, _native.STATUS_STEP_UNDERFLOW,
+        _native.STATUS_STATE_NOT_FINITE, _native.STATUS_DIVERGED)
+
+
+@pytest.mark.parametrize("name", PLANTS)
+def test_every_catalogue_plant_has_a_native_model_of_its_size(name):
+    p = load(name)
+    spec = native_model(p)
+    assert spec is not None
+    model_id, params = spec
+    (entry,) = [v for v in _native.MODELS.values() if v[0] == model_id]
+    assert entry[1:] == (p.n_states, p.n_inputs, len(params))
+    assert SimBackend(p, 50).integrator_kind == "native"
+
+
+# -- the vector fields ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", PLANTS)
+def test_c_vector_field_equals_the_python_one(name):
+    rng = np.random.default_rng(abs(hash(name)) % 2**32)
+    # also away from the defaults, so a parameter read from the wrong slot shows
+    plants = [load(name)]
+    if load(name).params:
+        plants.append(load(name, **{k: v * rng.uniform(0.8, 1.25) for k, v in load(name).params.items()}))
+    for p in plants:
+        X = random_states(p, rng, 300)
+        U = rng.uniform(-2.0, 2.0, (300, p.n_inputs)) * p.u_max
+        fast, batched = p.rhs(), p.f(X, U)
+        for x, u, fb in zip(X, U, batched):
+            c = c_rhs(p, x, u)
+            ref = fast(x, u)  # the integrator's hot path (_f1)
+            np.testing.assert_allclose(c, ref, rtol=1e-12, atol=1e-12 * (1.0 + np.max(np.abs(ref))))
+            np.testing.assert_allclose(c, fb, rtol=1e-12, atol=1e-12 * (1.0 + np.max(np.abs(fb))))
+
+
+def test_two_link_centrifugal_flag_is_honoured():
+    rot, cart = load("rotary_double_pendulum"), load("cart_double_pendulum")
+    assert native_model(rot)[1][-1] == 1.0 and native_model(cart)[1][-1] == 0.0
+    x = np.array([0.1, 3.0, 0.4, -0.2, 2.5, 0.7])  # theta1_dot = 3: the w1^2 terms matter
+    u = np.array([1.5])
+    for p in (rot, cart):
+        np.testing.assert_allclose(c_rhs(p, x, u), p.f(x, u), rtol=1e-12, atol=1e-12)
+
+
+def test_rhs_checks_its_arguments():
+    out = np.empty(2)
+    with pytest.raises(ValueError, match="unknown native model"):
+        _native.rhs(99, (), np.zeros(2), np.zeros(1), out)
+    with pytest.raises(ValueError, match="takes 1 parameters"):
+        _native.rhs(int(NativeModel.PENDULUM), (), np.zeros(2), np.zeros(1), out)
+    with pytest.raises(TypeError, match="float64"):
+        _native.rhs(int(NativeModel.PENDULUM), (1.0,), np.zeros(2, dtype=np.float32), np.zeros(1), out)
+    with pytest.raises(TypeError, match="expected 2 float64 values"):
+        _native.rhs(int(NativeModel.PENDULUM), (1.0,), np.zeros(3), np.zeros(1), out)
+    with pytest.raises(TypeError, match="writable"):
+        _native.rhs(int(NativeModel.PENDULUM), (1.0,), np.zeros(2), np.zeros(1), bytes(16))
+    with pytest.raises(ValueError, match="2 states and 1 inputs"):
+        _native.Integrator(int(NativeModel.PENDULUM), (1.0,), 4, 1)
+
+
+# -- the integrator ------------------------------------------------------------------------
+
+
+def lqr_gain(p: Plant, eq: str) -> np.ndarray:
+    A, B = p.linearize(eq)
+    P = solve_continuous_are(A, B, np.eye(p.n_states), np.eye(p.n_inputs))
+    return np.linalg.solve(np.eye(p.n_inputs), B.T @ P)
+
+
+def input_law(name: str):
+    """A closed-loop-ish input for each plant, as ``(x0, rate, law, feedback)``: LQR at an
+    unstable equilibrium where one is meaningful, a sinusoid around a stable one otherwise.
+
+    A feedback law is applied to each integrator's own state: fed the same inputs, two
+    integrations near an unstable equilibrium would drift apart at its unstable eigenvalue
+    (a 1e-17 difference grows like exp(5.5 t) on the rotary pendulum), whatever the integrators.
+    """
+    p = load(name)
+    rng = np.random.default_rng(7)
+    if name in ("cart_pendulum", "rotary_pendulum", "rotary_double_pendulum", "cart_double_pendulum"):
+        eq = "up" if "double" not in name else "up_up"
+        K, xe = lqr_gain(p, eq), p.equilibrium(eq)
+        x0 = xe + rng.normal(0.0, 0.02, p.n_states)
+        return x0, 60.0, lambda k, x: np.clip(-K @ p.difference(x, xe), -p.u_max, p.u_max), True
+    x0 = p.equilibrium(next(iter(p.equilibria))) + rng.normal(0.0, 0.2, p.n_states)
+    amp = 0.3 * p.u_max
+    return x0, 50.0, lambda k, x: amp * math.sin(0.9 * k / 50.0 + 0.3) * np.ones(p.n_inputs), False
+
+
+@pytest.mark.parametrize("name", PLANTS)
+def test_native_advance_takes_the_python_steps(name):
+    p = load(name)
+    x0, rate, law, feedback = input_law(name)
+    model_id, params = native_model(p)
+    py = SampleIntegrator(p.rhs())
+    na = NativeIntegrator(model_id, params, p.n_states, p.n_inputs)
+    assert na.h is None and py.h is None
+    xp, xn = x0.copy(), x0.copy()
+    for k in range(300):
+        up = law(k, xp)
+        un = law(k, xn) if feedback else up
+        t0, t1 = k / rate, (k + 1) / rate
+        xp = py.advance(t0, xp, t1, up, keep=True)
+        xn = na.advance(t0, xn, t1, un, keep=True)
+        assert np.max(np.abs(xn - xp)) <= 1e-9
+        assert len(na.steps) == len(py.steps)
+        assert na.h == pytest.approx(py.h, rel=1e-9)
+    assert na.n_evals == py.n_evals
+    assert np.all(np.isfinite(xp)) and np.max(np.abs(xp)) < 1e3
+
+
+def test_step_size_is_carried_and_settable():
+    p = load("rotary_double_pendulum")
+    model_id, params = native_model(p)
+    py = SampleIntegrator(p.rhs(), rtol=1e-10, atol=1e-12, max_step=0.004)
+    na = NativeIntegrator(model_id, params, 6, 1, rtol=1e-10, atol=1e-12, max_step=0.004)
+    x = p.equilibrium("down_down") + 0.3
+    xp = py.advance(0.0, x, 0.02, np.array([2.0]), keep=True)
+    xn = na.advance(0.0, x, 0.02, np.array([2.0]), keep=True)
+    assert na.h == pytest.approx(py.h, rel=1e-12) and na.h <= 0.004
+    assert len(na.steps) == len(py.steps) >= 5  # max_step bounds the steps
+    # an imposed step size is used as is (no new starting step)
+    py.h = na.h = 1e-3
+    xp = py.advance(0.02, xp, 0.04, np.array([-1.0]))
+    xn = na.advance(0.02, xn, 0.04, np.array([-1.0]))
+    np.testing.assert_allclose(xn, xp, rtol=0, atol=1e-12)
+    assert na.h == pytest.approx(py.h, rel=1e-12)
+    na.h = None
+    assert na.h is None
+    assert na.steps == []  # keep=False keeps nothing
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_an_empty_first_interval_learns_no_step_size(native):
+    # t1 == t0 first used to set h = 0, and the next interval then never advanced
+    p = load("pendulum")
+    integ = NativeIntegrator(*native_model(p), 2, 1) if native else SampleIntegrator(p.rhs())
+    x = np.array([1.0, 0.0])
+    np.testing.assert_array_equal(integ.advance(0.0, x, 0.0, np.zeros(1), keep=True), x)
+    assert integ.h is None and integ.steps == []
+    x1 = integ.advance(0.0, x, 0.02, np.zeros(1))
+    assert integ.h > 0 and not np.array_equal(x1, x)
+
+
+def test_native_integrator_attributes_mirror_the_python_one():
+    p = load("pendulum")
+    na = NativeIntegrator.for_plant(p, rtol=1e-8, atol=1e-10, max_step=0.5)
+    assert (na.rtol, na.atol, na.max_step) == (1e-8, 1e-10, 0.5)
+    na.rtol = 1e-7
+    assert na.rtol == 1e-7
+    na.n_evals = 0
+    na.advance(0.0, np.array([1.0, 0.0]), 0.1, np.zeros(1))
+    assert na.n_evals % 12 == 1
+    np.testing.assert_array_equal(na.rhs(np.array([1.0, 2.0]), np.array([0.5])), p.f([1.0, 2.0], 0.5))
+    # the input array is read, not kept or modified; y0 may be the output's twin
+    y = np.array([1.0, 0.0])
+    y1 = na.advance(0.1, y, 0.2, np.zeros(1))
+    assert y.tolist() == [1.0, 0.0] and y1 is not y
+
+
+def test_dense_output_from_native_kept_steps_equals_the_python_one():
+    p = load("pendulum")
+    model_id, params = native_model(p)
+    py = SampleIntegrator(p.rhs(), rtol=1e-10, atol=1e-12)
+    na = NativeIntegrator(model_id, params, 2, 1, rtol=1e-10, atol=1e-12)
+    x0, u = np.array([1.0, 0.5]), np.array([0.3])
+    py.advance(0.0, x0, 0.3, u, keep=True)
+    na.advance(0.0, x0, 0.3, u, keep=True)
+    assert len(na.steps) == len(py.steps) > 1
+    # the step sizes agree to ~1e-9 relative, not to rounding: the error estimate is a sum
+    # that cancels to ~1e-10 of its terms, so the order of the summation (numpy's BLAS
+    # against the C loop) shows in its last digits
+    for a, b in zip(na.steps, py.steps):
+        assert (a.t_old, a.t) == pytest.approx((b.t_old, b.t), rel=1e-8, abs=1e-15)
+    np.testing.assert_allclose(na.steps[-1].y, py.steps[-1].y, rtol=0, atol=1e-11)
+    dn, dp = na.dense(u), py.dense(u)
+    for t in np.linspace(0.0, 0.3, 31):
+        np.testing.assert_allclose(dn(t), dp(t), rtol=0, atol=1e-10)
+    # rebuilt from the C records on first access, then cached until the next call
+    assert na.steps is na.steps
+
+
+# -- the simulated backend -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["rotary_pendulum", "rotary_double_pendulum", "ball_beam_cart", "torus"])
+def test_backend_native_and_python_agree_sample_by_sample(name):
+    x0, rate, law, feedback = input_law(name)
+    p = load(name)
+    a = SimBackend(p, rate, native=True)
+    b = SimBackend(p, rate, native=False)
+    assert (a.integrator_kind, b.integrator_kind) == ("native", "python")
+    xa, xb = a.start(x0)[1], b.start(x0)[1]
+    for k in range(300):
+        ta, xa = a.step(law(k, xa) if feedback else law(k, xb))
+        tb, xb = b.step(law(k, xb))
+        assert ta == tb
+        assert np.max(np.abs(xa - xb)) <= 1e-9
+        assert len(a.integrator.steps) == len(b.integrator.steps)
+    t = a.t - 0.5 / rate  # inside the last interval
+    np.testing.assert_allclose(a.dense()(t), b.dense()(t), rtol=0, atol=1e-9)
+
+
+def test_backend_saturates_like_an_explicitly_clipped_python_run():
+    p = load("rotary_pendulum")  # u_max = 20
+    sim = SimBackend(p, 60)
+    assert sim.integrator_kind == "native"
+    ref = SampleIntegrator(p.rhs())
+    x = np.array([0.0, 0.0, math.pi - 0.3, 0.0])
+    sim.start(x)
+    for k, u in enumerate([55.0, -80.0, 12.0, 1e6, -20.0, np.inf]):
+        _, xs = sim.step(np.array([u]))
+        x = ref.advance(k / 60, x, (k + 1) / 60, np.array([float(np.clip(u, -20.0, 20.0))]), keep=True)
+        np.testing.assert_allclose(xs, x, rtol=0, atol=1e-12)
+        assert sim.integrator.last_u.tolist() == [float(np.clip(u, -20.0, 20.0))]
+    # a bound given to the backend, and one reassigned afterwards
+    sim = SimBackend(p, 60, u_max=5.0)
+    sim.start(np.zeros(4))
+    sim.step(np.array([9.0]))
+    assert sim.integrator.last_u.tolist() == [5.0]
+    sim.u_max = np.array([2.0])
+    sim.step(np.array([9.0]))
+    assert sim.integrator.last_u.tolist() == [2.0]
+    # the torus clips each input to its own bound
+    tor = SimBackend(load("torus", u_max=[1.0, 3.0]), 10)
+    tor.start(np.zeros(2))
+    _, xt = tor.step(np.array([5.0, -5.0]))
+    np.testing.assert_allclose(xt, [0.1, -0.3], atol=1e-14)
+
+
+def test_backend_accepts_inputs_that_are_not_float64_arrays():
+    p = load("pendulum")
+    for u in (0.5, [0.5], np.array([0.5], dtype=np.float32), np.array([[0.5]]), np.array([1, 0.5])[1:]):
+        a, b = SimBackend(p, 50, native=True), SimBackend(p, 50, native=False)
+        a.start(np.array([0.2, 0.0]))
+        b.start(np.array([0.2, 0.0]))
+        np.testing.assert_allclose(a.step(u)[1], b.step(u)[1], rtol=0, atol=1e-14)
+    for native in (True, False):
+        s = SimBackend(p, 50, native=native)
+        s.start(np.zeros(2))
+        with pytest.raises(ValueError):
+            s.step(np.zeros(3))
+
+
+def fault_of(native: bool, setup) -> str:
+    sim = setup(native)
+    with pytest.raises(PlantFault) as e:
+        sim.step(np.zeros(sim.plant.n_inputs))
+    return str(e.value)
+
+
+def _nan_state(native):
+    s = SimBackend(load("pendulum"), 50, native=native)
+    s.start(np.zeros(2))
+    s.step(np.ones(1))
+    s.rewind(s.t, np.array([np.nan, 0.0]))
+    return s
+
+
+def _nan_start(native):
+    s = SimBackend(load("rotary_pendulum"), 50, native=native)
+    s.start(np.array([0.0, np.nan, 0.0, 0.0]))
+    return s
+
+
+def _infinite_state(native):
+    # the position is infinite but the rates are not: the step is accepted, the state is not
+    s = SimBackend(load("double_integrator"), 50, native=native)
+    s.start(np.zeros(2))
+    s.step(np.ones(1))
+    s.rewind(s.t, np.array([np.inf, 0.0]))
+    return s
+
+
+def _infinite_angle(native):
+    # math.sin(inf) raises in the Python model's fast path; both paths must report a fault
+    s = SimBackend(load("rotary_pendulum"), 50, native=native)
+    s.start(np.zeros(4))
+    s.step(np.ones(1))
+    s.rewind(s.t, np.array([0.0, 0.0, np.inf, 0.0]))
+    return s
+
+
+def _underflow(native):
+    # a tolerance far below rounding: every step is rejected until the step size underflows
+    s = SimBackend(load("pendulum"), 50, rtol=0.0, atol=1e-140, native=native)
+    s.start(np.array([1.0, 0.0]))
+    return s
+
+
+@pytest.mark.parametrize("setup, message", [
+    (_nan_state, r"^integration failed near t = 0\.02 s: the state is not finite$"),
+    (_nan_start, r"^integration failed near t = 0 s: the state is not finite$"),
+    (_infinite_state, r"^the simulated state is not finite at t = 0\.0400 s$"),
+    (_infinite_angle, r"^integration failed near t = 0\.02 s: the state is not finite$"),
+    (_underflow, r"^integration step size underflow at t = 0 s \(stiff or divergent state\)$"),
+])
+def test_each_fault_has_the_python_message(setup, message):
+    native, python = fault_of(True, setup), fault_of(False, setup)
+    assert native == python
+    assert re.match(message, native), native
+
+
+def test_divergence_faults_with_the_python_message():
+    for native in (True, False):
+        blow = SimBackend(load("double_integrator", u_max=1e9), 1.0, divergence=1e3, native=native)
+        blow.start(np.zeros(2))
+        with pytest.raises(PlantFault, match=r"^the simulated state diverged \(\|x\| > 1000\) at t = 1\.0000 s$"):
+            blow.step(np.array([1e8]))
+        assert blow.t == 0.0 and blow.x.tolist() == [0.0, 0.0]  # a fault leaves the plant where it was
+    # a bound reassigned on the backend reaches the compiled check
+    sim = SimBackend(load("double_integrator"), 1.0)
+    sim.start(np.zeros(2))
+    sim.divergence = 0.1
+    with pytest.raises(PlantFault, match=r"\|x\| > 0\.1\)"):
+        sim.step(np.ones(1))
+
+
+def test_sample_status_codes_directly():
+    p = load("double_integrator", u_max=1e9)
+    na = NativeIntegrator.for_plant(p, u_max=p.u_max, divergence=1e3)
+    out = np.full(2, -7.0)
+    assert na.sample(0.0, 1.0, np.zeros(2), np.array([1e8]), out) == STATUS_DIVERGED
+    assert out.tolist() == [-7.0, -7.0]  # written on success only
+    assert na.sample(0.0, 1.0, np.zeros(2), np.array([1.0]), out) == STATUS_OK
+    assert out.tolist() == pytest.approx([0.5, 1.0], abs=1e-14)
+    assert na.sample(1.0, 2.0, np.array([np.inf, 0.0]), np.zeros(1), out) == STATUS_STATE_NOT_FINITE
+    assert na.sample(1.0, 2.0, np.array([0.0, np.nan]), np.zeros(1), out) == STATUS_ERROR_NOT_FINITE
+    with pytest.raises(ValueError, match="not an integration fault"):
+        na.fault(STATUS_DIVERGED)
+
+
+# -- choosing the integrator ---------------------------------------------------------------
+
+
+def test_dmdl_native_0_gives_the_python_path(monkeypatch):
+    p = load("rotary_pendulum")
+    monkeypatch.setenv("DMDL_NATIVE", "0")
+    sim = SimBackend(p, 60)
+    assert sim.integrator_kind == "python" and isinstance(sim.integrator, SampleIntegrator)
+    assert SimBackend(p, 60, native=True).integrator_kind == "native"  # explicit wins
+    monkeypatch.setenv("DMDL_NATIVE", "1")
+    assert SimBackend(p, 60).integrator_kind == "native"
+    monkeypatch.delenv("DMDL_NATIVE")
+    assert SimBackend(p, 60).integrator_kind == "native"
+
+
+def test_a_plant_without_a_c_model_uses_python():
+    class Drift(Plant):
+        name = "drift"
+        state_names = ("x",)
+
+        def _f(self, x, u):
+            return u[:, :1] - x
+
+    class Heavier(DoubleIntegrator):  # overrides the dynamics below the class with the C model
+        def _f(self, x, u):
+            return np.stack([x[:, 1], 2.0 * u[:, 0]], axis=1)
+
+    for plant in (Drift(), Heavier()):
+        assert native_model(plant) is None
+        sim = SimBackend(plant, 50)
+        assert sim.integrator_kind == "python"
+        with pytest.raises(ValueError, match="no C model"):
+            SimBackend(plant, 50, native=True)
+    # a subclass that only changes data keeps its C model
+    class Stiffer(DoubleIntegrator):
+        default_u_max = (3.0,)
+
+    assert SimBackend(Stiffer(), 50).integrator_kind == "native"
+
+
+def test_executor_runs_match_between_the_two_paths():
+    from dmdl.automaton.executor import Executor
+    from dmdl.checker import check_file
+
+    from conftest import SCRIPTS
+
+    results = []
+    for native in (True, False):
+        plan = check_file(SCRIPTS / "swingup.chor").plan
+        backend = SimBackend(plan.plant, plan.rate_hz, u_max=plan.u_max, native=native)
+        results.append(Executor(plan, backend, continuous=True).run())
+    a, b = results
+    assert a.status == b.status == "completed"
+    assert [(t["from"], t["to"], t["guard"]) for t in a.transitions] == \
+           [(t["from"], t["to"], t["guard"]) for t in b.transitions]
+    for ta, tb in zip(a.transitions, b.transitions):
+        assert ta["t"] == pytest.approx(tb["t"], abs=1e-9)
+        assert ta.get("t_located", 0.0) == pytest.approx(tb.get("t_located", 0.0), abs=1e-7)
+    assert any("t_located" in t for t in a.transitions)
+    for k in a.final_state:
+        assert a.final_state[k] == pytest.approx(b.final_state[k], abs=1e-7)
+
+
+def test_without_the_extension_everything_runs_on_python():
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys; sys.modules['dmdl.plants._native'] = None\n"  # as if it were not built
+        "import numpy as np\n"
+        "from dmdl.plants import load\n"
+        "from dmdl.plants.integrate import native_available\n"
+        "from dmdl.plants.sim import SimBackend\n"
+        "s = SimBackend(load('rotary_pendulum'), 60)\n"
+        "s.start(np.array([0.0, 0.0, 3.0, 0.0])); s.step(np.ones(1))\n"
+        "print(native_available(), s.integrator_kind)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "python"]
