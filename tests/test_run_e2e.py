@@ -53,6 +53,28 @@ def test_swingup_hands_off_into_the_region_and_balances(tmp_path, script, bound)
     assert plain.returncode == 0 and "hand-off pump." in plain.stdout
 
 
+def test_compiled_and_pure_python_paths_give_the_same_run(tmp_path, monkeypatch):
+    # the compiled integrator and hold kernels are an optimisation: DMDL_NATIVE=0 (what an
+    # install without a C compiler runs) must give the same automaton run
+    try:
+        import dmdl.control._kernels  # noqa: F401
+        import dmdl.plants._native  # noqa: F401
+    except ImportError:
+        pytest.skip("the C extensions are not built")
+    monkeypatch.setenv("DMDL_NATIVE", "1")
+    fast, _, p1 = run_json("swingup.chor", tmp_path)
+    monkeypatch.setenv("DMDL_NATIVE", "0")
+    slow, _, p2 = run_json("swingup.chor", tmp_path)
+    assert p1.returncode == p2.returncode == 0, p1.stderr + p2.stderr
+    assert (fast["integrator"], slow["integrator"]) == ("native", "python")
+    strip = lambda tr: [(r["from"], r["to"], r["guard"], r["t"]) for r in tr]  # noqa: E731
+    assert strip(fast["transitions"]) == strip(slow["transitions"])
+    for a, b in zip(fast["transitions"], slow["transitions"]):
+        assert abs(a.get("t_located", 0.0) - b.get("t_located", 0.0)) < 1e-9
+    for name, v in fast["final_state"].items():
+        assert abs(v - slow["final_state"][name]) < 1e-6, name
+
+
 @pytest.mark.parametrize("script", ["turns.chor", "turns_bean.chor"])
 def test_three_turns_end_at_rest_six_pi_away(tmp_path, script):
     s, rows, proc = run_json(script, tmp_path)

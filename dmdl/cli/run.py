@@ -139,6 +139,9 @@ def run(args: argparse.Namespace) -> int:
         close = getattr(display, "close", None)
         if close:
             close()
+    if not args.device:
+        # which integrator simulated the run: "native" (compiled) or "python" (no C build, DMDL_NATIVE=0)
+        res.extra["integrator"] = backend.integrator_kind
     if args.plot and history is not None:
         try:
             from dmdl.automaton.plot import plot_run
