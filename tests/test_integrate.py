@@ -20,7 +20,7 @@ def test_double_integrator_is_exact_under_held_input():
     si = SampleIntegrator(p.rhs())
     x = np.array([0.3, -0.2])
     t = 0.0
-    for k, u in enumerate([1.0, -0.5, 0.25, 0.0, 0.7]):
+    for u in [1.0, -0.5, 0.25, 0.0, 0.7]:
         x = si.advance(t, x, t + 0.1, np.array([u]))
         t += 0.1
     # by hand: piecewise quadratic

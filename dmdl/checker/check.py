@@ -41,7 +41,6 @@ from dmdl.errors import DmdlError, did_you_mean
 from dmdl.parser import ast
 from dmdl.parser.diagnostics import Diagnostic, ScriptErrors
 from dmdl.parser.expr import Value, evaluate
-from dmdl.parser.units import FREQUENCY, TIME
 from dmdl.plants import CATALOGUE, model_class
 from dmdl.plants.base import Plant, wrap_angle
 

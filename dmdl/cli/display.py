@@ -4,7 +4,6 @@ from __future__ import annotations
 
 __all__ = ["make_observer"]
 
-import sys
 import time
 from typing import Any, TextIO
 

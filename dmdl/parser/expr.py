@@ -100,7 +100,7 @@ class Value:
         if self.dim == TIME:
             return v
         if self.dim == FREQUENCY:
-            hint = (f"a duration is a time such as `2 s` or `500 ms`"
+            hint = ("a duration is a time such as `2 s` or `500 ms`"
                     + (f"; one period of {_fmt(v)} Hz is `{_fmt(1 / v)} s`" if v else ""))
         elif self.dim.is_plain:
             hint = f"add a unit: `{_fmt(v)} s` or `{_fmt(v)} ms`"

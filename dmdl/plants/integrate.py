@@ -261,7 +261,7 @@ def _dense_over(steps: Sequence[StepRecord], fun: Callable[[float, NDArray], NDA
     pieces = [(s.t_old, s.t, s.dense(fun)) for s in steps]
 
     def at(t: float) -> NDArray:
-        for t_old, t_new, p in pieces:
+        for _t_old, t_new, p in pieces:
             if t <= t_new:
                 return p(t)
         return pieces[-1][2](t)
