@@ -524,3 +524,29 @@ def test_cli_prints_a_pty_path_that_opens():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.parametrize("armed", [True, False])
+def test_device_dynamics_match_an_independent_integration(armed):
+    # Armed (a held COMMAND) the device integrates with the simulated backend's DOP853,
+    # compiled when built; disarmed its velocity servo makes u depend on the state and
+    # solve_ivp runs.  Either way the plant is the model: compare with a tight solve_ivp.
+    from scipy.integrate import solve_ivp
+
+    from dmdl.plants.integrate import NativeIntegrator, native_available
+
+    emu = RigEmulator("rotary_pendulum", initial_state=[0.1, 0.5, 2.8, -0.4])
+    if native_available():
+        assert isinstance(emu._held, NativeIntegrator)
+    emu.armed, emu._u_cmd = armed, 3.0
+    plant, x0 = emu.plant, emu.state
+    seg = emu._solve(0.05, dense=True)
+    assert seg is not None and seg.t1 == pytest.approx(0.05)
+
+    def law(y):
+        return emu._control(y)
+
+    ref = solve_ivp(lambda _t, y: plant.f(y, law(y)), (0.0, 0.05), x0, method="DOP853",
+                    rtol=1e-12, atol=1e-13, dense_output=True)
+    np.testing.assert_allclose(seg.x1, ref.y[:, -1], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(seg.at(0.02), ref.sol(0.02), rtol=0, atol=1e-7)

@@ -9,8 +9,11 @@ corruption, a throttled link with a small overrunning buffer, stalls, hang-ups).
 
 The device, as emulated
 -----------------------
-* **Dynamics.**  Between events the plant ``xdot = f(x, u)`` is integrated with
-  ``scipy.integrate.solve_ivp`` (RK45, ``rtol = 1e-9``) under the held input.  A COMMAND takes
+* **Dynamics.**  Between events the plant ``xdot = f(x, u)`` is integrated under the held
+  input with the simulated backend's error-controlled DOP853 (``rtol = 1e-9``; compiled, as
+  :class:`~dmdl.plants.integrate.NativeIntegrator`, when the C extension is built and the
+  plant has a C model), and with ``scipy.integrate.solve_ivp`` (RK45, ``rtol = 1e-9``) while the
+  disarmed velocity servo below makes ``u`` depend on the state.  A COMMAND takes
   effect the moment its last byte reaches the device (as on a motor driver), clamped to
   ``u_max``; a multi-input plant gets ``u`` on its first input and 0 on the others.  Angles are
   not wrapped inside the simulation, so the motor angle of a SAMPLE is the motor's unwrapped
@@ -87,7 +90,8 @@ import threading
 import time
 import tty
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -121,6 +125,7 @@ from dmdl.io.protocol import (
     encode,
 )
 from dmdl.plants import Plant, load
+from dmdl.plants.integrate import NativeIntegrator, SampleIntegrator
 
 FloatArray = NDArray[np.float64]
 
@@ -144,6 +149,25 @@ _POLL = 0.02  # s: the I/O threads' longest wait, so stop() and hangup() act pro
 _SENT_KEEP = 8192  # frames kept for tests (seq -> wire bytes)
 _EVENTS_KEEP = 10000
 _RTOL, _ATOL = 1e-9, 1e-10
+
+
+@dataclass
+class _Segment:
+    """The plant integrated from ``t0`` to ``t1`` under one control law: the end state, and the
+    states in between on demand (``at``, built at its first use: most segments never need it)."""
+
+    t0: float
+    t1: float
+    x1: FloatArray
+    _dense: Callable[[], Callable[[float], FloatArray]] | None = None
+    _at: Callable[[float], FloatArray] | None = None
+
+    def at(self, t: float) -> FloatArray:
+        if self._at is None:
+            if self._dense is None:
+                raise ValueError("this segment kept no dense output")
+            self._at = self._dense()
+        return np.asarray(self._at(t), dtype=float)
 
 
 # -- the link: one direction of a throttled, lossy UART --------------------------------------
@@ -595,7 +619,12 @@ class RigEmulator:
         # device state (written by the device thread only)
         self._x = self._x0.copy()
         self._t_sim = 0.0
-        self._seg: Any = None  # a solve_ivp result ahead of the device's time (see _prefetch)
+        self._seg: _Segment | None = None  # integrated ahead of the device's time (see _prefetch)
+        # the held-input integrator: one step size carried from segment to segment, as in the
+        # simulated backend; compiled when the extension is built and the plant has a C model
+        self._held: NativeIntegrator | SampleIntegrator = (
+            NativeIntegrator.for_plant(self.plant, rtol=_RTOL, atol=_ATOL)
+            or SampleIntegrator(self.plant.rhs(), rtol=_RTOL, atol=_ATOL))
         self._u_cmd = 0.0
         self._streaming = False
         self._stalled = False
@@ -836,8 +865,23 @@ class RigEmulator:
             u[0] = min(self.u_max, max(-self.u_max, -x[self._i_vel] / (BRAKE_TAU * self._brake_gain)))
         return u
 
-    def _solve(self, t_end: float, dense: bool) -> Any:
-        """``solve_ivp`` from the device's state and time to ``t_end`` under the present law."""
+    def _law_is_held(self) -> bool:
+        """True when ``u`` is constant between events (armed, or no servo to run while disarmed)."""
+        return self.armed or not (self._brake_gain and self._i_vel is not None)
+
+    def _solve(self, t_end: float, dense: bool) -> _Segment | None:
+        """The plant from the device's state and time to ``t_end`` under the present law."""
+        t0, x0 = self._t_sim, self._x
+        if self._law_is_held():
+            u = self._control(x0)
+            held = self._held
+            try:
+                x1 = held.advance(t0, x0, t_end, u, keep=dense)
+            except (DmdlError, ValueError, FloatingPointError):
+                return None
+            if not np.all(np.isfinite(x1)):
+                return None
+            return _Segment(t0, t_end, np.array(x1, dtype=float), (lambda: held.dense(u)) if dense else None)
         f, ctrl = self.plant.f, self._control
         try:
             sol = solve_ivp(
@@ -848,7 +892,8 @@ class RigEmulator:
             return None
         if not sol.success or not np.all(np.isfinite(sol.y[:, -1])):
             return None
-        return sol
+        return _Segment(float(sol.t[0]), float(sol.t[-1]), np.array(sol.y[:, -1], dtype=float),
+                        (lambda: sol.sol) if dense else None)
 
     def _prefetch(self) -> None:
         """Integrate ahead to the next tick while idle, so that the tick's SAMPLE goes out at once.
@@ -864,12 +909,13 @@ class RigEmulator:
         if t <= self._t_sim:
             return
         seg = self._seg
-        if seg is not None and seg.t[0] <= self._t_sim and t <= seg.t[-1]:
-            x1 = seg.y[:, -1] if t == seg.t[-1] else seg.sol(t)
+        x1: FloatArray | None
+        if seg is not None and seg.t0 <= self._t_sim and t <= seg.t1:
+            x1 = seg.x1 if t == seg.t1 else seg.at(t)
         else:
             self._seg = None
             sol = self._solve(t, dense=False)
-            x1 = None if sol is None else sol.y[:, -1]
+            x1 = None if sol is None else sol.x1
         if x1 is not None:
             self._x = np.array(x1, dtype=float)
         else:
