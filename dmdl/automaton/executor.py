@@ -225,8 +225,8 @@ class Executor:
         plan = self.plan
         self.u = np.zeros(self.plant.n_inputs)
         self.t, self.x = 0.0, plan.x0.copy()
-        self.t_prev: float | None = None
-        self.act: _Active | None = None
+        self.t_prev = None
+        self.act = None
         self._wall0 = time.monotonic()
         # per-run constants of the sample loop (looked up once, not at every sample)
         self._send = None if self.realtime else getattr(self.backend, "send_command", None)
@@ -338,7 +338,8 @@ class Executor:
                 return False
         # every transition that fires at this sample (bounded: Zeno is a fault)
         jumps_here = 0
-        while act is not None and not act.idle and (reason := self._end_reason(act, t, ctx)) is not None:
+        # (ctx is set whenever act is)
+        while act is not None and not act.idle and ctx is not None and (reason := self._end_reason(act, t, ctx)) is not None:
             why, guard = reason
             t_loc = None
             if guard is not None and self.t_prev is not None and jumps_here == 0:

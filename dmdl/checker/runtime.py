@@ -42,6 +42,19 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+# closures over one value each (typed: mypy cannot infer a lambda with default arguments)
+def _constant(v: float) -> Fn:
+    return lambda c: v
+
+
+def _state(i: int) -> Fn:
+    return lambda c: float(c.x[i])
+
+
+def _input(i: int) -> Fn:
+    return lambda c: float(c.u[i])
+
+
 _FUNCS: dict[str, Callable[[float], float]] = {
     "abs": abs,
     "sin": math.sin,
@@ -61,15 +74,13 @@ def compile_expr(e: ast.Expr, names: RuntimeNames) -> Fn:
             except UnitSyntaxError as exc:
                 raise CompileError("unknown-unit", str(exc), e.span) from None
             value *= factor
-        return lambda c, v=value: v
+        return _constant(value)
     if isinstance(e, ast.Name):
         n = e.id
         if n in names.states:
-            i = names.states.index(n)
-            return lambda c, i=i: float(c.x[i])
+            return _state(names.states.index(n))
         if n in names.inputs:
-            i = names.inputs.index(n)
-            return lambda c, i=i: float(c.u[i])
+            return _input(names.inputs.index(n))
         if n == "t":
             return lambda c: c.t_mode
         if n == "pi":

@@ -13,6 +13,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from types import ModuleType
 
 from dmdl import __version__
 from dmdl.errors import DmdlError
@@ -44,8 +45,8 @@ exit codes: 0 ok, 1 script rejected, 2 usage error, 3 run faulted (stopped safel
 """
 
 
-def _available() -> dict[str, object]:
-    mods = {}
+def _available() -> dict[str, ModuleType]:
+    mods: dict[str, ModuleType] = {}
     for name, path in COMMANDS.items():
         try:
             mods[name] = importlib.import_module(path)
@@ -65,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"dmdl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for mod in _available().values():
-        mod.add_parser(sub)  # type: ignore[attr-defined]
+        mod.add_parser(sub)
     return parser
 
 

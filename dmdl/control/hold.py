@@ -13,11 +13,16 @@ from __future__ import annotations
 
 __all__ = ["HoldController"]
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dmdl.control import base
 from dmdl.control.base import Controller, wrapped_error
+
+if TYPE_CHECKING:
+    from dmdl.control.roa import Region
 
 
 class HoldController(Controller):
@@ -33,7 +38,7 @@ class HoldController(Controller):
     """
 
     def __init__(self, k: ArrayLike, point: ArrayLike, *, u_eq: ArrayLike | float = 0.0,
-                 angles: ArrayLike | None = None, region: object | None = None) -> None:
+                 angles: ArrayLike | None = None, region: Region | None = None) -> None:
         k = np.atleast_2d(np.asarray(k, dtype=float))
         super().__init__(k.shape[0])
         self.k = k
@@ -62,24 +67,25 @@ class HoldController(Controller):
     def _choose_v(self, x: NDArray) -> None:
         self.v = np.zeros(self.n_inputs)
         r = self.region
-        if r is None or self.n_inputs != 1 or not bool(r.contains(x)):  # type: ignore[attr-defined]
+        if r is None or self.n_inputs != 1 or not bool(r.contains(x)):
             return
-        st = r.stationary  # type: ignore[attr-defined]
+        st = r.stationary
         if st is not None and st.kind == "line":
             # every x_v on Ker A is an equilibrium (u_v = 0): rest wherever the entry state leads
-            self.v[0] = float(r.best_v(x))  # type: ignore[attr-defined]
-        elif r.guard_margin(np.array(x, dtype=float)) >= 0 and self._in_origin_ellipsoid(x):  # type: ignore[attr-defined]
+            self.v[0] = float(r.best_v(x))
+        elif r.guard_margin(np.array(x, dtype=float)) >= 0 and self._in_origin_ellipsoid(x):
             # inside E(K, 0): the plain law reaches the point itself, with no standing input
             pass
         else:
             # elsewhere in L the affine law of Thm 4.1.2 keeps the input unsaturated, at the
             # price of the standing input u_v at x_v
-            self.v[0] = float(r.best_v(x))  # type: ignore[attr-defined]
+            self.v[0] = float(r.best_v(x))
 
     def _in_origin_ellipsoid(self, x: NDArray) -> bool:
         r = self.region
+        assert r is not None  # called by _choose_v, with a region
         dx = self._dx(np.array(x, dtype=float))
-        return float(dx @ r.K @ dx) <= float(r.alpha0)  # type: ignore[attr-defined]
+        return float(dx @ r.K @ dx) <= float(r.alpha0)
 
     def __call__(self, t: float, x: ArrayLike) -> NDArray[np.float64]:
         fast = self._fast

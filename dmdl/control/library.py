@@ -365,7 +365,7 @@ def _build_circling(req: DesignRequest) -> Design:
         raise ParameterError(f"the circling law (Section 6.2) is for rotary_double_pendulum, not {req.plant.name}")
     kw = _circling_kwargs(req)
     params = dict(req.plant.params)
-    circ_kw = {k: (np.asarray(v, float) if k == "k" else float(v)) for k, v in kw.items()
+    circ_kw: dict[str, Any] = {k: (np.asarray(v, float) if k == "k" else float(v)) for k, v in kw.items()
                if k in ("gamma", "k", "energy_ref", "energy_band")}
     if "k" in circ_kw:
         circ_kw["k"] = np.asarray(circ_kw["k"], float)[:4]

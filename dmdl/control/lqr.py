@@ -20,6 +20,8 @@ from __future__ import annotations
 
 __all__ = ["lqr", "thesis_riccati", "thesis_gain", "controllable", "stabilizable"]
 
+from typing import Any, cast
+
 import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
@@ -27,6 +29,8 @@ from numpy.typing import ArrayLike, NDArray
 from dmdl.errors import ControlDesignError, ParameterError, ShapeError
 
 FloatArray = NDArray[np.float64]
+#: eigenvalues as numpy returns them: float64 when all are real, else complex128
+EigArray = NDArray[np.inexact[Any]]
 
 #: relative tolerance of the PBH rank tests and of the symmetry / definiteness checks
 DEFAULT_TOL = 1e-8
@@ -179,7 +183,7 @@ def _solve_are(A: FloatArray, B: FloatArray, Q: FloatArray, R: FloatArray) -> Fl
 
 def lqr(
     A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike | float, *, tol: float = DEFAULT_TOL
-) -> tuple[FloatArray, FloatArray, FloatArray]:
+) -> tuple[FloatArray, FloatArray, EigArray]:
     """Standard LQR, python-control's convention: ``u = -K x``.
 
     Solves ``A'S + SA - S B R^-1 B'S + Q = 0`` for the stabilising ``S`` and returns
@@ -217,7 +221,7 @@ def lqr(
     R_arr = _weight("R", _square("R", R_arr, m), tol, strict=True)
     _check_design(A, B, Q, tol)
     S = _solve_are(A, B, Q, R_arr)
-    K = np.linalg.solve(R_arr, B.T @ S)
+    K = cast(FloatArray, np.linalg.solve(R_arr, B.T @ S))  # float64 in, float64 out
     E = np.linalg.eigvals(A - B @ K)
     if np.max(E.real) >= 0.0:  # pragma: no cover - guarded by the checks above
         raise ControlDesignError(f"the Riccati solution does not stabilise: closed-loop poles {E}")

@@ -29,6 +29,7 @@ __all__ = ["MinGainResult", "min_gain", "min_gain_result", "factor_polynomial", 
 
 from dataclasses import dataclass
 from math import comb
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -59,7 +60,7 @@ class MinGainResult:
 
     k: FloatArray
     norm: float
-    poles: NDArray[np.complex128]
+    poles: NDArray[np.inexact[Any]]  # float64 when all are real (as numpy returns them), else complex128
     sigma: float
     q: FloatArray
     p: FloatArray
@@ -161,7 +162,7 @@ def _affine_map(A: FloatArray, b: FloatArray, sigma: float) -> tuple[FloatArray,
     for i in range(n):
         Tinv[i] = r
         r = r @ A
-    a = np.poly(A)[::-1][:n]  # det(sI - A) = s^n + a_{n-1} s^(n-1) + ... + a_0
+    a = cast(FloatArray, np.poly(A)[::-1][:n])  # det(sI - A) = s^n + a_{n-1} s^(n-1) + ... + a_0
     S = shift_matrix(sigma, n)
     Sinv = np.linalg.inv(S)
     p_sigma = np.array([comb(n, i) * sigma ** (n - i) for i in range(n)])

@@ -24,6 +24,7 @@ __all__ = ["StationarySet", "Region", "stationary_set", "region_of_attraction"]
 
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -100,7 +101,7 @@ def _stationary(A: FloatArray, b: FloatArray, k: FloatArray, u_bound: float, tol
     """Thm 4.1.1 for a checked single-input ``(A, b)`` and a stabilising gain ``k`` (n,)."""
     Acl = A - np.outer(b, k)
     try:
-        w = -np.linalg.solve(Acl, b)
+        w = cast(FloatArray, -np.linalg.solve(Acl, b))  # float64 in, float64 out
     except np.linalg.LinAlgError:
         raise ControlDesignError("A - b k is singular: the gain does not stabilise (A, b)") from None
     kw = float(k @ w)

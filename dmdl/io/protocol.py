@@ -352,7 +352,8 @@ def decode(body: bytes) -> tuple[int, Message]:
     msg: Message
     if tp in (HELLO, ARM, DISARM):
         _expect_len(TYPE_NAMES[tp], payload, 0)
-        msg = {HELLO: Hello, ARM: Arm, DISARM: Disarm}[tp]()
+        empty: dict[int, type[Hello | Arm | Disarm]] = {HELLO: Hello, ARM: Arm, DISARM: Disarm}
+        msg = empty[tp]()
     elif tp == COMMAND:
         _expect_len("COMMAND", payload, _F32.size)
         msg = Command(_F32.unpack(payload)[0])
@@ -361,13 +362,13 @@ def decode(body: bytes) -> tuple[int, Message]:
             raise ProtocolError(
                 f"INFO: expected a payload of {_INFO.size} to {_INFO.size + MAX_NAME} bytes, got {len(payload)}"
             )
-        fields = _INFO.unpack_from(payload)
+        proto, channels, adc_bits, flags, rate_hz, watchdog_ms, u_max = _INFO.unpack_from(payload)
         raw_name = payload[_INFO.size :]
         try:
             name = raw_name.decode("ascii")
         except UnicodeDecodeError:
             raise ProtocolError(f"INFO name: expected ASCII bytes, got {raw_name!r}") from None
-        msg = Info(*fields, name=name)
+        msg = Info(proto, channels, adc_bits, flags, rate_hz, watchdog_ms, u_max, name=name)
     elif tp == SAMPLE:
         extra = len(payload) - _SAMPLE.size
         if extra < 0 or extra % 2:

@@ -166,6 +166,25 @@ class RigBackend:
         self._running = False
         self._stopped = False
         self._hellos = 0
+        # the tracking of the link angles and the statistics: typed here, set by the resets
+        self._angles: NDArray[np.float64] | None
+        self._raw_prev: NDArray[np.float64] | None
+        self._t_us_prev: int | None
+        self._t_wraps: int
+        self._t_last: float
+        self._latencies: list[float]
+        self.sample_gaps: int
+        self.max_gap: float
+        self.commands_sent: int
+        self.samples: int
+        self.late_samples: int
+        self.clamped: int
+        self.disarm_sent: int
+        self.disarm_acked: bool
+        self.device_frame_errors: int
+        self.arm_resent: int
+        self._tr_base: dict[str, int]
+        self._last_tr_stats: dict[str, int]
         self._reset_tracking()
         self._reset_stats()
 
@@ -438,6 +457,7 @@ class RigBackend:
         """
         lat = np.asarray(self._latencies, dtype=float) * 1e3
         lat = lat[np.isfinite(lat)]
+        latency: dict[str, float | None]
         if lat.size:
             latency = {
                 "median": float(np.median(lat)),
@@ -627,6 +647,7 @@ class RigBackend:
             # First sample: [0, 2 pi), so a rig at rest hanging down (pi) is far from the cut.
             angles = np.mod(raw, _TWO_PI)
         else:
+            assert self._raw_prev is not None  # set with _angles
             step = np.mod(raw - self._raw_prev + math.pi, _TWO_PI) - math.pi
             angles = self._angles + step
         self._raw_prev = raw
@@ -686,15 +707,15 @@ class RigBackend:
 
     def _reset_tracking(self) -> None:
         self._u_held = 0.0
-        self._angles: NDArray[np.float64] | None = None
-        self._raw_prev: NDArray[np.float64] | None = None
-        self._t_us_prev: int | None = None
+        self._angles = None
+        self._raw_prev = None
+        self._t_us_prev = None
         self._t_wraps = 0
         self._t_last = math.nan
         self._estimator = AlphaBetaVelocity(self.channels, self._estimator.bandwidth_hz)
 
     def _reset_stats(self) -> None:
-        self._latencies: list[float] = []
+        self._latencies = []
         self.sample_gaps = 0
         self.max_gap = 0.0
         self.commands_sent = 0

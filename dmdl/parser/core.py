@@ -14,7 +14,7 @@ __all__ = ["parse", "parse_file", "MAX_DEPTH"]
 import gc
 import os
 from dataclasses import replace
-from typing import Any
+from typing import Any, cast
 
 from lark.exceptions import LarkError, UnexpectedInput
 
@@ -65,7 +65,8 @@ def parse(text: str | bytes, filename: str = "<string>") -> ast.Script:
                 # the slow path gives Lark's own exception (for match_examples), or the tree
                 # when the fast lexer was more strict than Lark's (never less: see fast.py)
                 builder.diagnostics = []
-                decls = parser.parse(text)
+                # the inline AstBuilder makes parse() return the declarations, not a Tree
+                decls = cast(list[Any], parser.parse(text))
             finally:
                 if gc_was_enabled:
                     gc.enable()
@@ -178,8 +179,8 @@ def _assemble(decls: list[Any], deferred: list[Diagnostic], text: str, filename:
     for extra in plants[1:]:
         diags.append(Diagnostic("second-plant", "a script drives one plant: a second `plant` declaration",
                                 extra.span, "remove one of them", ((plants[0].span, "first plant here"),)))
-    for extra in runs[1:]:
-        diags.append(Diagnostic("second-run", "a script has at most one `run` line", extra.span,
+    for extra_run in runs[1:]:
+        diags.append(Diagnostic("second-run", "a script has at most one `run` line", extra_run.span,
                                 "join them: `run a, b, c` (or name a `choreography`)",
                                 ((runs[0].span, "first run line here"),)))
     if diags:

@@ -328,6 +328,7 @@ def _binop(e: ast.BinOp, env: Mapping[str, EnvValue]) -> Value:
             raise _fail("wrong-shape", f"cannot raise {a.describe()} to a power", e.span,
                         "powers apply to scalars")
         p = b.data
+        assert isinstance(p, float)  # b.is_scalar
         if (a.dim.time or a.dim.angle) and not float(p).is_integer():
             raise _fail("wrong-dimension", f"a quantity with a unit ({a.dim.unit()}) can only be raised "
                         f"to a whole power, got {_fmt(p)}", e.right.span)
@@ -336,7 +337,7 @@ def _binop(e: ast.BinOp, env: Mapping[str, EnvValue]) -> Value:
         except (OverflowError, ZeroDivisionError):
             raise _fail("not-finite", "the power overflows or divides by zero", e.span) from None
         if isinstance(data, complex):
-            raise _fail("not-finite", f"a negative number to a fractional power ({_fmt(a.data)}^{_fmt(p)})",
+            raise _fail("not-finite", f"a negative number to a fractional power ({_fmt(float(a.data))}^{_fmt(p)})",
                         e.span)
         dim = a.dim ** int(p) if (a.dim.time or a.dim.angle) else PLAIN
         return _finite(Value(float(data), dim, e.span))

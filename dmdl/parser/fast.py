@@ -73,6 +73,7 @@ def _tokens(text: str) -> list[Tok]:
         if m is None:
             raise FastPathError(pos)
         kind = m.lastgroup
+        assert kind is not None  # every alternative of _TOKEN_RE is a named group
         if kind == "nl":
             start, end = m.span(kind)
             line += text.count("\n", start, end)
@@ -154,6 +155,7 @@ def _reducer(rule: Any, builder: Any) -> Any:
         if flatten is not None:
             return flatten
         return lambda children: _Splice(children)
+    assert method is not None  # not inline: the builder's method, or the `?rule` stand-in above
     if flatten is not None:
         if expand1:
             def reduce_(children: list[Any]) -> Any:

@@ -17,7 +17,7 @@ import re
 import unicodedata
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 from lark.exceptions import UnexpectedCharacters, UnexpectedInput, UnexpectedToken
 
@@ -365,7 +365,8 @@ def syntax_diagnostic(err: UnexpectedInput, text: str, file: str,
     """The diagnostic for a Lark failure on ``text``; ``parse_fn`` parses an example (the same
     parser, for ``match_examples``)."""
     if isinstance(err, UnexpectedCharacters):
-        return character_diagnostic(text, file, err.pos_in_stream)
+        # lark declares pos_in_stream None on the base class; the lexer's error always sets it
+        return character_diagnostic(text, file, cast(int, err.pos_in_stream))
     if not isinstance(err, UnexpectedToken):  # (Lark's LALR raises no other kind; be safe)
         pos = getattr(err, "pos_in_stream", None) or 0
         return Diagnostic("syntax", "the script cannot be parsed here", span_at(text, file, pos, pos + 1))

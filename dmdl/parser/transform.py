@@ -12,7 +12,7 @@ from __future__ import annotations
 __all__ = ["AstBuilder", "Tok", "token_span"]
 
 from dataclasses import replace
-from typing import Any
+from typing import Any, cast
 
 from lark import Token, Transformer
 
@@ -53,7 +53,8 @@ _TOKENS = (Token, Tok)
 
 def token_span(file: str, tok: Token | Tok) -> Span:
     """The span of one token."""
-    return Span(file, tok.line, tok.column, tok.end_line, tok.end_column, tok.start_pos, tok.end_pos)
+    t = cast(Tok, tok)  # a lexed token has its position (lark's Token types it Optional)
+    return Span(file, t.line, t.column, t.end_line, t.end_column, t.start_pos, t.end_pos)
 
 
 class _Pos:
@@ -135,19 +136,22 @@ class AstBuilder(Transformer):  # type: ignore[type-arg]
 
     # -- helpers
     def _span(self, first: Any, last: Any) -> Span:
-        # the hot path of the parser: no intermediate Span for tokens
-        a = first if type(first) is Tok or isinstance(first, Token) else first.span
-        b = last if type(last) is Tok or isinstance(last, Token) else last.span
+        # the hot path of the parser: no intermediate Span for tokens (and no cast: a token and
+        # a Span have the same position fields, which lark's Token types as Optional)
+        a: Any = first if type(first) is Tok or isinstance(first, Token) else first.span
+        b: Any = last if type(last) is Tok or isinstance(last, Token) else last.span
         return Span(self.file, a.line, a.column, b.end_line, b.end_column, a.start_pos, b.end_pos)
 
     def _sp(self, x: Any) -> Span:
         if isinstance(x, _TOKENS):
-            return Span(self.file, x.line, x.column, x.end_line, x.end_column, x.start_pos, x.end_pos)
+            t = cast(Tok, x)  # a lexed token has its position (lark's Token types it Optional)
+            return Span(self.file, t.line, t.column, t.end_line, t.end_column, t.start_pos, t.end_pos)
         return x.span  # type: ignore[no-any-return]
 
-    def _name(self, tok: Token) -> ast.Name:
-        return ast.Name(Span(self.file, tok.line, tok.column, tok.end_line, tok.end_column,
-                             tok.start_pos, tok.end_pos), tok.value)
+    def _name(self, tok: Token | Tok) -> ast.Name:
+        t = cast(Tok, tok)  # a lexed token has its position (lark's Token types it Optional)
+        return ast.Name(Span(self.file, t.line, t.column, t.end_line, t.end_column,
+                             t.start_pos, t.end_pos), t.value)
 
     def _kwargs(self, args: _Args | None, owner: str) -> tuple[ast.Kwarg, ...]:
         if args is None:
@@ -300,13 +304,14 @@ class AstBuilder(Transformer):  # type: ignore[type-arg]
             items = value.items
         else:
             items = (value,)
+        names = [x for x in items if isinstance(x, ast.Name)]
         bad = [x for x in items if not isinstance(x, ast.Name)]
         if bad or not items:
             self.diagnostics.append(Diagnostic(
                 "bad-output-map", "the output map y of an affine atom is a list of state names",
                 bad[0].span if bad else value.span, "write `y = (theta1, theta2)`"))
             return None
-        return tuple(items)
+        return tuple(names)
 
     def hold(self, c: list[Any]) -> _Body:
         return _Body("hold", (self._name(c[1]), c[3]), self._span(c[0], c[-1]))

@@ -51,7 +51,7 @@ if TYPE_CHECKING:
 try:  # the compiled core; absent when the package was installed without a C compiler
     from dmdl.plants import _native
 except ImportError:  # pragma: no cover - depends on the build
-    _native = None
+    _native = None  # type: ignore[assignment]  # _native.pyi types the module; mypy has no "module or None"
 
 _A = DOP853.A[: DOP853.n_stages, : DOP853.n_stages]
 _B = DOP853.B

@@ -81,6 +81,7 @@ class SimBackend(Backend):
     #: which integrator runs the samples: "native" (compiled) or "python"
     integrator_kind: Literal["native", "python"]
     integrator: SampleIntegrator | NativeIntegrator
+    _u_max: NDArray
 
     def __init__(
         self,
@@ -131,10 +132,12 @@ class SimBackend(Backend):
         return self._u_max
 
     @u_max.setter
-    def u_max(self, value: ArrayLike) -> None:
-        self._u_max = value  # type: ignore[assignment]
+    def u_max(self, value: NDArray) -> None:
+        self._u_max = value
         if self._sample is not None:
-            self.integrator.u_max = value  # type: ignore[assignment]
+            # the compiled path (see __init__): the integrator is the native one
+            assert isinstance(self.integrator, NativeIntegrator)
+            self.integrator.u_max = value
 
     @property
     def divergence(self) -> float:

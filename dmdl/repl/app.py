@@ -165,7 +165,7 @@ def run_terminal(shell: Shell, *, json_mode: bool = False, out: IO[str] | None =
     except OSError as exc:
         print(f"dmdl repl: history not kept ({path}: {exc.strerror})", file=sys.stderr)
         hist = InMemoryHistory()
-    prompt = PromptSession(history=hist, completer=ReplCompleter(session).completer, complete_while_typing=False)
+    prompt: PromptSession[str] = PromptSession(history=hist, completer=ReplCompleter(session).completer, complete_while_typing=False)
     real_out = out or sys.stdout
     print_lock = threading.Lock()
 

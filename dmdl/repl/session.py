@@ -49,7 +49,7 @@ from dmdl.checker.check import DECLARATION_KEYWORDS
 from dmdl.errors import DmdlError, PlantFault
 from dmdl.io.log import RunLog, open_log
 from dmdl.parser import ast
-from dmdl.plants.sim import SimBackend
+from dmdl.plants.sim import Backend, SimBackend
 
 #: a plant at rest within this distance of a point (``|plant.difference(x, p)|``) is at it
 #: (the checker's own tolerance for matching a start state to a point)
@@ -235,7 +235,7 @@ class _Events(Observer):
         self.emit(SessionEvent(kind, t, text, dict(record)))
 
 
-class _RigDriver:
+class _RigDriver(Backend):
     """A rig as the live executor sees it: while safe-stopped, a step reads the disarmed rig."""
 
     can_locate = False
