@@ -36,7 +36,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dmdl.checker import CheckResult, check_bytes, check_source
+from dmdl.checker import CheckResult, check_bytes, check_file, check_source
 from dmdl.cli import main as cli_main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -632,3 +632,18 @@ def test_unknown_atom_does_not_hide_an_earlier_chain_break() -> None:
             "atom balance = hold up with lqr(Q = diag(1, 1, 100, 1)) for 5 s\n"
             "run settle, balance, setle\n")
     assert _codes(text) == [("chain-break", 5, 13), ("unknown-atom", 5, 22)]
+
+
+def test_a_script_without_a_run_line_has_no_atom_string(tmp_path: Path) -> None:
+    # declarations only (what `dmdl repl` loads): valid, with no atom uses; the choreographies
+    # are checked on their own, and the last one checked must not leak into the result
+    script = tmp_path / "norun.chor"
+    script.write_text(
+        "plant pendulum\n  input |u| <= 5\n  rate 50 Hz\npoint down = {x: 0}\n"
+        "atom a = hold down with lqr(Q = diag(1, 1)) for 1 s\n"
+        "atom b = hold down with lqr(Q = diag(2, 1)) for 1 s\n"
+        "choreography c1 = a, b\nchoreography c2 = b\n", encoding="utf-8")
+    res = check_file(script)
+    assert res.ok and res.plan is None and res.atoms == [] and res.info["winding"] is None
+    proc = subprocess.run([sys.executable, "-m", "dmdl", "check", str(script)], capture_output=True, text=True)
+    assert proc.returncode == 0 and "no run line" in proc.stdout, proc.stdout + proc.stderr

@@ -112,6 +112,13 @@ class _Checker:
         self.energy: Callable[[Any], float] | None = None
         self.rejected_points: set[str] = set()  # defined, but invalid (reported once, there)
         self._cycles: set[frozenset[str]] = set()
+        # every atom the script defines, valid or not (a use of an invalid one is not "unknown")
+        self.script_atom_names: set[str] = {a.name.id for a in script.atoms}
+        # where the string being checked starts (set by check_script; None: not known)
+        self.start_point: str | None = None
+        # what the last checked string resolved to: its atom uses and the final winding
+        self.resolved: list[dict[str, Any]] = []
+        self.final_winding: list[int] | None = None
 
     # -- reporting -------------------------------------------------------------------------
 
@@ -269,8 +276,8 @@ class _Checker:
         plant = self.plant
         assert plant is not None
         # the plant's named equilibria are points of every script, unless redeclared
-        for name, x in plant.equilibria.items():
-            self.points[name] = PointInfo(name, x, self.script.plant.name.span, "equilibrium")
+        for name, xe in plant.equilibria.items():
+            self.points[name] = PointInfo(name, xe, self.script.plant.name.span, "equilibrium")
         declared: dict[str, ast.Span] = {}
         for p in self.script.points:
             name = p.name.id
@@ -526,10 +533,10 @@ class _Checker:
                     return None
                 direction = {"upward": 1, "downward": -1, None: 0}[t.direction]
                 if n in plant.angles:
-                    fn = lambda c, i=i, v=v: float(wrap_angle(c.x[i] - v))  # noqa: E731
+                    fn = _angle_offset(i, v)
                     jump = math.pi
                 else:
-                    fn = lambda c, i=i, v=v: float(c.x[i] - v)  # noqa: E731
+                    fn = _offset(i, v)
                     jump = math.inf
                 return lambda: G.Crossing(fn, text, direction=direction, jump=jump, hysteresis=1e-3)
             if isinstance(t, ast.InRoa):
@@ -703,7 +710,7 @@ class _Checker:
         reported: set[tuple[str, str, int]] = set()
         prev: tuple[AtomInfo, ast.Node] | None = None
         here: str | None = self.start_point
-        self.resolved: list[dict[str, Any]] = []
+        self.resolved = []
         ok = True
         for k, (a, node, _dur) in enumerate(uses):
             if a.kind not in ("affine",) and (a.source is None or a.target is None):
@@ -768,6 +775,20 @@ def _dedupe(diags: list[Diagnostic]) -> list[Diagnostic]:
     return out
 
 
+# closures over one coordinate each (typed: mypy cannot infer a lambda with default arguments)
+def _angle_offset(i: int, v: float) -> Callable[[G.GuardContext], float]:
+    return lambda c: float(wrap_angle(c.x[i] - v))
+
+
+def _offset(i: int, v: float) -> Callable[[G.GuardContext], float]:
+    return lambda c: float(c.x[i] - v)
+
+
+def _region_invariant(region: library.Region, name: str) -> Callable[[], G.Guard]:
+    """A factory of the hold's invariant: stay in its region of attraction."""
+    return lambda: G.Level(lambda ctx: region.guard_margin(ctx.x), f"the region of attraction L({name})")
+
+
 def _matrix_or_scalar(v: Value) -> Any:
     if v.is_scalar:
         return float(v.as_number())
@@ -796,8 +817,6 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
     string may end on an open-ended hold (the REPL keeps it running until the next fragment).
     """
     c = _Checker(script)
-    c.script_atom_names = {a.name.id for a in script.atoms}  # type: ignore[attr-defined]
-    c.start_point = None  # type: ignore[attr-defined]
     c.check_plant()
     result = CheckResult(False, c.diags, script.source, script.filename, script=script)
     if c.plant is None:
@@ -830,9 +849,9 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
     c.check_atoms()
     for ch in script.choreographies:
         if ch.name.id in c.choreos or ch.name.id in c.atoms:
-            first = c.choreos[ch.name.id].name.span if ch.name.id in c.choreos else c.atoms[ch.name.id].decl.name.span
+            first_span = c.choreos[ch.name.id].name.span if ch.name.id in c.choreos else c.atoms[ch.name.id].decl.name.span
             c.error("duplicate-choreography", f"{ch.name.id} is defined twice", ch.name.span,
-                    related=((first, "first defined here"),))
+                    related=((first_span, "first defined here"),))
             continue
         c.choreos[ch.name.id] = ch
     # the start state: match it to the first atom's source point
@@ -844,6 +863,7 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
         del c.diags[n_diags:]  # only looking: the run line is checked (and reported) below
         if first_uses and first_uses[0][0].source:
             a0 = first_uses[0][0]
+            assert a0.source is not None
             p0 = c.points[a0.source]
             region = a0.design.region if a0.design else None
             inside = bool(region.contains(x0)) if region is not None else False
@@ -870,12 +890,15 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
                 start_name, x0 = eq[0], eq[1].copy()
             else:
                 x0 = np.zeros(plant.n_states)
-    c.start_point = start_name  # type: ignore[attr-defined]
+    c.start_point = start_name
     # every choreography is checked as a string on its own (its own start is its first atom)
     for ch in c.choreos.values():
-        saved, c.start_point = c.start_point, None  # type: ignore[attr-defined]
+        saved, c.start_point = c.start_point, None
         c.check_string(ch.items, None)
-        c.start_point = saved  # type: ignore[attr-defined]
+        c.start_point = saved
+    # what the result reports (the resolved atoms, the winding) is the run's string only, not
+    # the last choreography's: a script without a run line has no atom string
+    c.resolved, c.final_winding = [], None
     uses = None
     total = None
     run_duration_rejected = False
@@ -894,12 +917,12 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
                 c.error("never-ends", f"the run never ends: its last atom, {last.name}, has no duration or guard",
                         lnode.span, "give the run a duration: `run ... for 10 s`, or the atom one: `... for 5 s`")
                 uses = None
-    result.atoms = getattr(c, "resolved", [])
+    result.atoms = c.resolved
     result.plant = plant
     errors = [d for d in _dedupe(c.diags) if d.severity == "error"]
     result.diagnostics = sorted(_dedupe(c.diags), key=lambda d: (d.span.line, d.span.column))
     result.ok = not errors
-    result.info = {"rate_hz": c.rate, "start": start_name, "winding": getattr(c, "final_winding", None)}
+    result.info = {"rate_hz": c.rate, "start": start_name, "winding": c.final_winding}
     if result.ok and uses and x0 is not None:
         result.plan = _plan(c, uses, x0, total, start_name or "", script.filename)
     return result
@@ -914,10 +937,9 @@ def _plan(c: _Checker, uses: list[tuple[AtomInfo, ast.Node, float | None]], x0: 
         d = a.design
         assert d is not None
         region = d.region
-        inv = None
+        inv: Callable[[], G.Guard] | None = None
         if a.kind == "hold" and region is not None:
-            inv = (lambda region=region, n=a.name: G.Level(lambda ctx: region.guard_margin(ctx.x),
-                                                          f"the region of attraction L({n})"))
+            inv = _region_invariant(region, a.name)
         call = a.decl.call if isinstance(a.decl, ast.AffineAtom) else a.decl.controller
         atoms.append(AtomPlan(
             name=a.name, kind=a.kind, make_controller=d.make,
@@ -961,7 +983,7 @@ def check_bytes(data: bytes | str, filename: str) -> CheckResult:
     try:
         script = parse(data, filename)
     except ScriptErrors as exc:
-        text = exc.source if getattr(exc, "source", None) else (data if isinstance(data, str) else data.decode("utf-8", "replace"))
+        text = exc.source if exc.source else (data if isinstance(data, str) else data.decode("utf-8", "replace"))
         return CheckResult(False, list(exc.diagnostics), text, filename)
     return check_script(script)
 

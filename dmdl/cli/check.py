@@ -77,7 +77,12 @@ def run(args: argparse.Namespace) -> int:
             plant = result.plant.name if result.plant else "?"
             string = ", ".join(a["name"] for a in result.atoms[:12]) + (" ..." if len(result.atoms) > 12 else "")
             where = f"; starts at {result.info.get('start')}" if result.info.get("start") else ""
-            print(f"ok: {args.script}: {plant}, {n} atom uses ({string}){where}")
+            if result.plan is None:
+                # declarations only: valid, and what `dmdl repl` loads, but nothing to run
+                print(f"ok: {args.script}: {plant}, no run line (declarations only; "
+                      f"`dmdl repl {args.script}` runs fragments of them){where}")
+            else:
+                print(f"ok: {args.script}: {plant}, {n} atom uses ({string}){where}")
             if graph is not None and args.automaton:
                 print(graph.to_text())
             if args.dot:
