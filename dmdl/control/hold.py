@@ -50,7 +50,7 @@ class HoldController(Controller):
         self.v = np.zeros(k.shape[0])
         self._bias = self.u_eq + self.v
         self._bias0 = float(self._bias[0])
-        # one input and the compiled kernel: the law is one call (see _u)
+        # one input and the compiled kernel: the law is one call (see __call__)
         self._fast = None
         if base.kernels is not None and k.shape[0] == 1:
             self._fast = (np.ascontiguousarray(self.point), self.angles.astype(np.uint8),

@@ -881,6 +881,8 @@ class RigEmulator:
                 return None
             if not np.all(np.isfinite(x1)):
                 return None
+            # the dense output is the integrator's last interval: valid while this segment is
+            # self._seg, since nothing is integrated until the segment has been dropped
             return _Segment(t0, t_end, np.array(x1, dtype=float), (lambda: held.dense(u)) if dense else None)
         f, ctrl = self.plant.f, self._control
         try:
