@@ -288,3 +288,21 @@ def test_a_fault_leaves_the_plant_safe_and_the_session_goes_on(session):
     assert any(e.kind == "safe" for e in session.events)
     reply = Shell(session).handle(":where")
     assert reply.ok and reply.message.startswith("safe (u = 0)")
+
+
+def test_offset_reaches_the_rig_backend_and_needs_a_device(tmp_path):
+    from dmdl.io.emulator import RigEmulator
+    from dmdl.repl.session import open_session
+
+    emu = RigEmulator("rotary_pendulum", rate_hz=60).start()
+    try:
+        session = open_session(SCRIPTS / "swingup.chor", device=emu.path, offsets=["theta2=2deg"])
+        try:
+            assert session.backend.offsets.tolist() == pytest.approx([np.radians(2.0)])
+        finally:
+            session.backend.stop()
+    finally:
+        emu.stop()
+    p = subprocess.run([sys.executable, "-m", "dmdl", "repl", str(SCRIPTS / "swingup.chor"), "--offset", "theta2=0.1"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert p.returncode == 2 and "it needs --device" in p.stderr, p.stderr

@@ -433,3 +433,39 @@ def test_device_watchdog_when_the_host_process_freezes(rig, tmp_path):
     assert s["status"] == "faulted" and ("FAULT 1" in msg or "disarmed itself" in msg or "host watchdog" in msg)
     rows = read_csv(log)
     check_log_complete(rows, s, emu)
+
+
+def test_offset_calibrates_the_link_angle(rig, tmp_path):
+    # the link hangs at pi; an encoder offset of 5 deg makes the host see pi - 5 deg from the
+    # first row on (the count's quantum is 2 pi / 4096 = 0.0015 rad on the thesis link)
+    emu = rig()
+    log = tmp_path / "offset.csv"
+    proc = start_host(emu, log, "--offset", "theta2=5deg", "--until", "0.5")
+    out, err = finish(proc)
+    assert proc.returncode in (0, 3), err
+    check_no_traceback(err)
+    rows = read_csv(log)
+    assert rows, err
+    th2 = float(rows[0]["theta2"])
+    assert abs(wrap(th2 - (math.pi - math.radians(5.0)))) < 0.003, th2
+
+
+@pytest.mark.parametrize("extra, says", [
+    (("--offset", "theta3=0.1"), "unknown link channel of rotary_pendulum 'theta3'"),
+    (("--offset", "theta2"), "expected NAME=ANGLE"),
+    (("--offset", "theta2=abc"), "expected a number of radians"),
+    (("--offset", "theta2=0.1", "--offset", "theta2=0.2"), "theta2 is given twice"),
+])
+def test_bad_offsets_are_usage_errors_before_arming(rig, tmp_path, extra, says):
+    emu = rig()
+    proc = start_host(emu, tmp_path / "bad.csv", *extra)
+    out, err = finish(proc, timeout=30)
+    assert proc.returncode == 2 and says in err, err
+    check_no_traceback(err)
+    assert emu.arm_count == 0
+
+
+def test_offset_needs_a_device(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "dmdl", "run", str(SCRIPT), "--offset", "theta2=0.1"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--offset calibrates a rig's encoders: it needs --device" in proc.stderr

@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 
-from dmdl.errors import LinkError, ParameterError, PlantFault, ShapeError
+from dmdl.errors import LinkError, ParameterError, PlantFault, ShapeError, UnknownNameError
 from dmdl.io.framing import FrameDecoder, cobs_encode
 from dmdl.io.protocol import (
     Ack,
@@ -31,7 +31,7 @@ from dmdl.io.protocol import (
     decode,
     encode,
 )
-from dmdl.io.rig import RigBackend, plant_links
+from dmdl.io.rig import RigBackend, parse_offsets, plant_links
 from dmdl.io.transport import open_transport
 from dmdl.io.velocity import AlphaBetaVelocity, alpha_beta_gains
 from dmdl.plants import load
@@ -534,3 +534,22 @@ def test_backend_parameters_checked():
     with pytest.raises(ParameterError, match="rotary plant"):
         RigBackend("loop://", "pendulum", rate_hz=50, u_max=1.0)
 
+
+
+def test_parse_offsets_names_units_and_errors():
+    double, single = load("rotary_double_pendulum"), load("rotary_pendulum")
+    assert parse_offsets([], single) is None
+    assert parse_offsets(["theta2=0.013"], single) == [0.013]
+    # channels not named get 0; degrees and an explicit rad are understood; spaces are ignored
+    assert parse_offsets(["theta3 = -90deg"], double) == [0.0, -math.pi / 2]
+    assert parse_offsets(["theta3=0.5rad", "theta2=1"], double) == [1.0, 0.5]
+    with pytest.raises(UnknownNameError, match="did you mean 'theta2'"):
+        parse_offsets(["theta=0.1"], single)
+    for bad, says in (("theta2", "expected NAME=ANGLE"), ("theta2=", "expected NAME=ANGLE"),
+                      ("theta2=inf", "finite"), ("theta2=1e", "a number of radians")):
+        with pytest.raises(ParameterError, match=says):
+            parse_offsets([bad], single)
+    with pytest.raises(ParameterError, match="given twice"):
+        parse_offsets(["theta2=0", "theta2=1"], single)
+    with pytest.raises(ParameterError, match="rotary plant"):
+        parse_offsets(["theta2=0"], load("pendulum"))

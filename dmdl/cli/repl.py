@@ -58,6 +58,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("script", type=Path, nargs="?", help="the .chor script whose declarations to load")
     p.add_argument("--device", metavar="URL", help="drive a rig: a serial device, socket://host:port, rfc2217://...")
     p.add_argument("--baud", type=int, default=115200, help="serial speed for --device (default 115200)")
+    p.add_argument("--offset", action="append", default=[], metavar="LINK=ANGLE",
+                   help="calibration offset of a link encoder for --device: theta2=0.013 (rad) or "
+                        "theta2=0.7deg; repeat for theta3 (default 0: zero is upright)")
     p.add_argument("--json", action="store_true", help="print one JSON object per input line")
     p.set_defaults(handler=run)
     return p
@@ -82,8 +85,11 @@ def run(args: argparse.Namespace) -> int:
     # the control thread samples at up to a few hundred Hz: a short GIL switch interval keeps
     # it on time while the prompt thread checks a fragment (CPython's default is 5 ms)
     sys.setswitchinterval(0.0005)
+    if args.offset and not args.device:
+        print("dmdl repl: error: --offset calibrates a rig's encoders: it needs --device", file=sys.stderr)
+        return EXIT_USAGE
     try:
-        session = open_session(args.script, device=args.device, baud=args.baud)
+        session = open_session(args.script, device=args.device, baud=args.baud, offsets=args.offset)
     except ScriptFileError as exc:
         print(f"dmdl repl: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -51,6 +51,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="start each mode at its guard's located time, not at the next sample")
     p.add_argument("--device", metavar="URL", help="drive a rig: a serial device, socket://host:port, rfc2217://...")
     p.add_argument("--baud", type=int, default=115200, help="serial speed for --device (default 115200)")
+    p.add_argument("--offset", action="append", default=[], metavar="LINK=ANGLE",
+                   help="calibration offset of a link encoder for --device, subtracted from its angle: "
+                        "theta2=0.013 (rad) or theta2=0.7deg; repeat for theta3 (default 0: zero is upright)")
     p.set_defaults(handler=run)
     return p
 
@@ -109,12 +112,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"dmdl run: error: {args.script} has no `run` line: nothing to run", file=sys.stderr)
         return EXIT_USAGE
     plant = plan.plant
+    if args.offset and not args.device:
+        print("dmdl run: error: --offset calibrates a rig's encoders: it needs --device", file=sys.stderr)
+        return EXIT_USAGE
     try:
         if args.device:
-            from dmdl.io.rig import RigBackend
+            from dmdl.io.rig import RigBackend, parse_offsets
 
             backend: Any = RigBackend(args.device, plant, baud=args.baud, rate_hz=plan.rate_hz,
-                                      u_max=float(plan.u_max[0]))
+                                      u_max=float(plan.u_max[0]), offsets=parse_offsets(args.offset, plant))
             backend.open()
         else:
             backend = SimBackend(plant, plan.rate_hz, u_max=plan.u_max, noise=args.noise, seed=args.seed)

@@ -16,7 +16,7 @@ their velocities from an alpha-beta tracker driven by the plant's predicted link
 
 from __future__ import annotations
 
-__all__ = ["RigBackend", "plant_links"]
+__all__ = ["RigBackend", "parse_offsets", "plant_links"]
 
 import math
 import time
@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from dmdl.errors import DmdlError, LinkError, ParameterError, PlantFault, ShapeError
+from dmdl.errors import DmdlError, LinkError, ParameterError, PlantFault, ShapeError, UnknownNameError
 from dmdl.errors import positive as _positive
 from dmdl.io.protocol import (
     FAULT_FRAME_ERRORS,
@@ -81,6 +81,43 @@ def plant_links(plant: Plant) -> int:
             f"and {n_inputs} input(s)"
         )
     return k - 1
+
+
+def parse_offsets(specs: Sequence[str], plant: Plant) -> list[float] | None:
+    """Calibration offsets from ``NAME=ANGLE`` texts (the command line's ``--offset``).
+
+    ``NAME`` is a link channel of ``plant`` (``theta2``, and ``theta3`` on the double pendulum);
+    ``ANGLE`` is in radians, or in degrees with a ``deg`` suffix (``theta2=0.013``,
+    ``theta3=-1.5deg``).  Channels not named get 0.  Returns one offset per channel, in channel
+    order, or None when ``specs`` is empty.  Raises ParameterError (bad text, a channel named
+    twice) or UnknownNameError (not a link channel, with a suggestion).
+    """
+    if not specs:
+        return None
+    names = [f"theta{i}" for i in range(2, plant_links(plant) + 2)]
+    out: dict[str, float] = {}
+    for spec in specs:
+        name, sep, text = spec.partition("=")
+        name, text = name.strip(), text.strip()
+        if not sep or not name or not text:
+            raise ParameterError(f"offset {spec!r}: expected NAME=ANGLE, e.g. theta2=0.013 or theta2=0.7deg")
+        if name not in names:
+            raise UnknownNameError(f"link channel of {plant.name}", name, names)
+        if name in out:
+            raise ParameterError(f"offset {spec!r}: {name} is given twice")
+        scale = 1.0
+        if text.endswith("deg"):
+            text, scale = text[:-3].strip(), math.pi / 180.0
+        elif text.endswith("rad"):
+            text = text[:-3].strip()
+        try:
+            value = float(text) * scale
+        except ValueError:
+            raise ParameterError(f"offset {spec!r}: expected a number of radians (or degrees with deg)") from None
+        if not math.isfinite(value):
+            raise ParameterError(f"offset {spec!r}: expected a finite angle")
+        out[name] = value
+    return [out.get(n, 0.0) for n in names]
 
 
 

@@ -33,7 +33,7 @@ import math
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -802,9 +802,10 @@ def initial_plan(text: str, filename: str) -> tuple[Plan, str]:
 
 def open_session(path: str | Path, *, device: str | None = None, baud: int = 115200,
                  on_event: Callable[[SessionEvent], None] | None = None, realtime: bool = True,
-                 text: str | None = None) -> LiveSession:
+                 text: str | None = None, offsets: Sequence[str] = ()) -> LiveSession:
     """Read a script, build the backend (simulation or ``device``), and return the session
-    (not yet started)."""
+    (not yet started).  ``offsets``: the rig's calibration, as ``NAME=ANGLE`` texts
+    (:func:`dmdl.io.rig.parse_offsets`)."""
     from dmdl.checker import ScriptFileError
 
     name = str(path)
@@ -817,9 +818,10 @@ def open_session(path: str | Path, *, device: str | None = None, baud: int = 115
             raise ScriptFileError(f"cannot read {name}: {getattr(exc, 'strerror', None) or exc}") from None
     plan, note = initial_plan(text, name)
     if device:
-        from dmdl.io.rig import RigBackend
+        from dmdl.io.rig import RigBackend, parse_offsets
 
-        backend: Any = RigBackend(device, plan.plant, baud=baud, rate_hz=plan.rate_hz, u_max=float(plan.u_max[0]))
+        backend: Any = RigBackend(device, plan.plant, baud=baud, rate_hz=plan.rate_hz, u_max=float(plan.u_max[0]),
+                                  offsets=parse_offsets(offsets, plan.plant))
         backend.open()
     else:
         backend = SimBackend(plan.plant, plan.rate_hz, u_max=plan.u_max)
