@@ -159,15 +159,7 @@ class CartDoublePendulum(TwoLinkPlant):
 
     def _setup(self) -> None:
         p = self.params
-        self._core = TwoLinkCore(
-            J2=p["I2"] + p["m3"] * p["L2"] ** 2,
-            I3=p["I3"],
-            c=p["m3l3"] * p["L2"],
-            k2=p["m2l2"] + p["m3"] * p["L2"],
-            k3=p["m3l3"],
-            g=p["g"],
-            L1=1.0,  # b2 = -(m2l2 + m3 L2) cos theta2: no arm between the input and the links
-            centrifugal=False,
-        )
+        # L1 = 1: b2 = -(m2l2 + m3 L2) cos theta2, no arm between the input and the links
+        self._core = TwoLinkCore.from_links(p, L1=1.0, centrifugal=False)
         self._core.check(self.name)
 

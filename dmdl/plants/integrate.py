@@ -37,7 +37,7 @@ __all__ = [
 import enum
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Generic, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -52,6 +52,8 @@ try:  # the compiled core; absent when the package was installed without a C com
     from dmdl.plants import _native
 except ImportError:  # pragma: no cover - depends on the build
     _native = None  # type: ignore[assignment]  # _native.pyi types the module; mypy has no "module or None"
+
+_T = TypeVar("_T")
 
 _A = DOP853.A[: DOP853.n_stages, : DOP853.n_stages]
 _B = DOP853.B
@@ -300,6 +302,21 @@ def _bounds(u_max: ArrayLike, m: int) -> list[float]:
     return np.broadcast_to(np.asarray(u_max, dtype=float), (m,)).tolist()
 
 
+class _CField(Generic[_T]):
+    """An attribute of :class:`NativeIntegrator` that is the same-named field of its C object."""
+
+    def __init__(self, name: str, doc: str) -> None:
+        self.name, self.__doc__ = name, doc
+
+    def __get__(self, obj: NativeIntegrator | None, owner: type | None = None) -> _T:
+        if obj is None:
+            return self  # type: ignore[return-value]  # the class attribute: the descriptor itself
+        return getattr(obj._c, self.name)
+
+    def __set__(self, obj: NativeIntegrator, value: _T) -> None:
+        setattr(obj._c, self.name, value)
+
+
 class NativeIntegrator:
     """:class:`SampleIntegrator` compiled: DOP853 over sample intervals on a C vector field.
 
@@ -355,47 +372,13 @@ class NativeIntegrator:
 
     # -- the SampleIntegrator interface ----------------------------------------------------
 
-    @property
-    def h(self) -> float | None:
-        """The step size carried into the next interval (None before the first one)."""
-        return self._c.h
-
-    @h.setter
-    def h(self, value: float | None) -> None:
-        self._c.h = value
-
-    @property
-    def n_evals(self) -> int:
-        """Evaluations of the vector field, counted as :class:`SampleIntegrator` counts them."""
-        return self._c.n_evals
-
-    @n_evals.setter
-    def n_evals(self, value: int) -> None:
-        self._c.n_evals = value
-
-    @property
-    def rtol(self) -> float:
-        return self._c.rtol
-
-    @rtol.setter
-    def rtol(self, value: float) -> None:
-        self._c.rtol = value
-
-    @property
-    def atol(self) -> float:
-        return self._c.atol
-
-    @atol.setter
-    def atol(self, value: float) -> None:
-        self._c.atol = value
-
-    @property
-    def max_step(self) -> float:
-        return self._c.max_step
-
-    @max_step.setter
-    def max_step(self, value: float) -> None:
-        self._c.max_step = value
+    # the integrator's settings and counters live in the C object; these read and write them
+    h = _CField[float | None]("h", "The step size carried into the next interval (None before the first one).")
+    n_evals = _CField[int]("n_evals", "Evaluations of the vector field, counted as SampleIntegrator counts them.")
+    rtol = _CField[float]("rtol", "Relative tolerance of the embedded pair.")
+    atol = _CField[float]("atol", "Absolute tolerance of the embedded pair.")
+    max_step = _CField[float]("max_step", "Largest internal step (s).")
+    divergence = _CField[float]("divergence", "sample() reports STATUS_DIVERGED beyond this max |x_i|.")
 
     @property
     def u_max(self) -> tuple[float, ...]:
@@ -405,14 +388,6 @@ class NativeIntegrator:
     @u_max.setter
     def u_max(self, value: ArrayLike | None) -> None:
         self._c.u_max = None if value is None else _bounds(value, self.m)
-
-    @property
-    def divergence(self) -> float:
-        return self._c.divergence
-
-    @divergence.setter
-    def divergence(self, value: float) -> None:
-        self._c.divergence = value
 
     @property
     def last_u(self) -> NDArray:

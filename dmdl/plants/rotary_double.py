@@ -11,6 +11,7 @@ from __future__ import annotations
 
 __all__ = ["RotaryDoublePendulum", "TwoLinkCore", "TwoLinkPlant"]
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import math
@@ -54,6 +55,24 @@ class TwoLinkCore:
     mu2: float = 0.0
     mu3: float = 0.0
     centrifugal: bool = True
+
+    @classmethod
+    def from_links(cls, p: Mapping[str, float], *, L1: float, mu2: float = 0.0, mu3: float = 0.0,
+                   centrifugal: bool) -> TwoLinkCore:
+        """The core of links with the thesis's parameters ``p`` (I2, I3, L2, m2l2, m3l3, m3, g):
+        ``J2 = I2 + m3 L2^2``, ``c = m3l3 L2``, ``k2 = m2l2 + m3 L2``, ``k3 = m3l3`` (3.11)."""
+        return cls(
+            J2=p["I2"] + p["m3"] * p["L2"] ** 2,
+            I3=p["I3"],
+            c=p["m3l3"] * p["L2"],
+            k2=p["m2l2"] + p["m3"] * p["L2"],
+            k3=p["m3l3"],
+            g=p["g"],
+            L1=L1,
+            mu2=mu2,
+            mu3=mu3,
+            centrifugal=centrifugal,
+        )
 
     def check(self, plant: str) -> None:
         """Raise :class:`ParameterError` unless ``M`` is positive definite for every angle."""
@@ -266,17 +285,6 @@ class RotaryDoublePendulum(TwoLinkPlant):
 
     def _setup(self) -> None:
         p = self.params
-        self._core = TwoLinkCore(
-            J2=p["I2"] + p["m3"] * p["L2"] ** 2,
-            I3=p["I3"],
-            c=p["m3l3"] * p["L2"],
-            k2=p["m2l2"] + p["m3"] * p["L2"],
-            k3=p["m3l3"],
-            g=p["g"],
-            L1=p["L1"],
-            mu2=p["mu2"],
-            mu3=p["mu3"],
-            centrifugal=True,
-        )
+        self._core = TwoLinkCore.from_links(p, L1=p["L1"], mu2=p["mu2"], mu3=p["mu3"], centrifugal=True)
         self._core.check(self.name)
 
