@@ -1,8 +1,15 @@
 """The compiled core (dmdl.plants._native) against the pure-Python integrator and models.
 
-The C vector fields must equal the Python ones, and the C integrator must take the same steps
-as :class:`SampleIntegrator` and fault with the same messages; the simulated backend picks the
-compiled path by itself and ``DMDL_NATIVE=0`` turns it off.
+The C vector fields must equal the Python ones; the C integrator and :class:`SampleIntegrator`
+must each agree with an independent reference (a tight ``solve_ivp``) at the tolerance their
+``rtol``/``atol`` justify, take about as many steps, and fault with the same messages; the
+simulated backend picks the compiled path by itself and ``DMDL_NATIVE=0`` turns it off.
+
+Nothing here compares the two integrators to their last digits.  They are not bit-identical,
+and cannot be made so on every machine: the error estimate of a DOP853 step cancels to about
+1e-10 of its terms, so the order of a sum (the BLAS kernel numpy picks at run time: SkylakeX,
+Haswell, ...; against the C loop) moves each chosen step size in its sixth to ninth digit, and
+may flip the acceptance of a step whose error ratio is within ~1e-6 of 1.
 """
 
 from __future__ import annotations
@@ -12,6 +19,7 @@ import re
 
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
 from scipy.linalg import solve_continuous_are
 
 from dmdl.errors import PlantFault
@@ -149,25 +157,55 @@ def input_law(name: str):
     return x0, 50.0, lambda k, x: amp * math.sin(0.9 * k / 50.0 + 0.3) * np.ones(p.n_inputs), False
 
 
+def error_budget(integ, n_steps: int, x_scale: float) -> float:
+    """The accumulated error that an integrator's tolerances justify after ``n_steps`` steps.
+
+    The error control holds each accepted step's local error below ``atol + rtol * |x|`` (the
+    estimate's own norm; it overestimates DOP853's 8th-order error by orders of magnitude).
+    On these runs errors do not grow (contracting closed loops, or a bounded input on a
+    plant that is not driven away from its point within the run), so they at most add up.
+    Measured on every catalogue plant: 1e-14 against the reference, where this allows ~1e-7.
+    """
+    return n_steps * (integ.atol + integ.rtol * x_scale)
+
+
+def reference_advance(p: Plant, t0: float, x: np.ndarray, t1: float, u: np.ndarray) -> np.ndarray:
+    """The independent reference: scipy's own DOP853 at tolerances 10^4 tighter than ours."""
+    sol = solve_ivp(lambda t, y: p.f(y, u), (t0, t1), x, method="DOP853", rtol=1e-13, atol=1e-15)
+    assert sol.success, sol.message
+    return sol.y[:, -1]
+
+
+def steps_close(a: int, b: int) -> bool:
+    """Step counts of the two integrators: equal but for steps whose acceptance flipped."""
+    return abs(a - b) <= max(2, 0.01 * max(a, b))
+
+
 @pytest.mark.parametrize("name", PLANTS)
-def test_native_advance_takes_the_python_steps(name):
+def test_native_and_python_advance_agree_with_a_tight_reference(name):
     p = load(name)
-    x0, rate, law, feedback = input_law(name)
+    x0, rate, law, _feedback = input_law(name)
     model_id, params = native_model(p)
     py = SampleIntegrator(p.rhs())
     na = NativeIntegrator(model_id, params, p.n_states, p.n_inputs)
     assert na.h is None and py.h is None
-    xp, xn = x0.copy(), x0.copy()
+    # Each integration is closed with its own law (a feedback law on its own state): fed the
+    # same inputs, runs near an unstable point drift apart at its unstable eigenvalue.
+    xp, xn, xr = x0.copy(), x0.copy(), x0.copy()
+    steps_p = steps_n = 0
     for k in range(300):
-        up = law(k, xp)
-        un = law(k, xn) if feedback else up
         t0, t1 = k / rate, (k + 1) / rate
-        xp = py.advance(t0, xp, t1, up, keep=True)
-        xn = na.advance(t0, xn, t1, un, keep=True)
-        assert np.max(np.abs(xn - xp)) <= 1e-9
-        assert len(na.steps) == len(py.steps)
-        assert na.h == pytest.approx(py.h, rel=1e-9)
-    assert na.n_evals == py.n_evals
+        xr = reference_advance(p, t0, xr, t1, law(k, xr))
+        xp = py.advance(t0, xp, t1, law(k, xp), keep=True)
+        xn = na.advance(t0, xn, t1, law(k, xn), keep=True)
+        steps_p, steps_n = steps_p + len(py.steps), steps_n + len(na.steps)
+        scale = 1.0 + float(np.max(np.abs(xr)))
+        tol = error_budget(py, max(steps_p, steps_n), scale)
+        assert np.max(np.abs(xp - xr)) <= tol, (k, xp, xr)
+        assert np.max(np.abs(xn - xr)) <= tol, (k, xn, xr)
+        assert np.max(np.abs(xn - xp)) <= 2 * tol
+    assert steps_close(steps_n, steps_p), (steps_n, steps_p)
+    assert steps_close(na.n_evals // 12, py.n_evals // 12)  # 12 evaluations per step
     assert np.all(np.isfinite(xp)) and np.max(np.abs(xp)) < 1e3
 
 
@@ -179,17 +217,35 @@ def test_step_size_is_carried_and_settable():
     x = p.equilibrium("down_down") + 0.3
     xp = py.advance(0.0, x, 0.02, np.array([2.0]), keep=True)
     xn = na.advance(0.0, x, 0.02, np.array([2.0]), keep=True)
-    assert na.h == pytest.approx(py.h, rel=1e-12) and na.h <= 0.004
-    assert len(na.steps) == len(py.steps) >= 5  # max_step bounds the steps
+    # the step size carried to the next interval: within max_step, and the same up to the
+    # ~1e-6 that the cancelling error estimate leaves to the order of its sums
+    assert 0 < na.h <= 0.004 and 0 < py.h <= 0.004
+    assert na.h == pytest.approx(py.h, rel=1e-4)
+    assert len(na.steps) >= 5 and len(py.steps) >= 5  # max_step bounds the steps
+    assert steps_close(len(na.steps), len(py.steps))
     # an imposed step size is used as is (no new starting step)
     py.h = na.h = 1e-3
+    xr = reference_advance(p, 0.02, reference_advance(p, 0.0, x, 0.02, np.array([2.0])), 0.04, np.array([-1.0]))
     xp = py.advance(0.02, xp, 0.04, np.array([-1.0]))
     xn = na.advance(0.02, xn, 0.04, np.array([-1.0]))
-    np.testing.assert_allclose(xn, xp, rtol=0, atol=1e-12)
-    assert na.h == pytest.approx(py.h, rel=1e-12)
+    tol = error_budget(py, 40, 1.0 + np.max(np.abs(xr)))  # 20 steps of <= 1e-3 per interval
+    np.testing.assert_allclose(xp, xr, rtol=0, atol=tol)
+    np.testing.assert_allclose(xn, xr, rtol=0, atol=tol)
+    assert na.h == pytest.approx(py.h, rel=1e-4)
     na.h = None
     assert na.h is None
     assert na.steps == []  # keep=False keeps nothing
+
+
+def test_an_imposed_step_size_is_the_first_step():
+    # the first step of the next interval is the imposed size exactly (not a new starting step);
+    # a double integrator with u held is a quadratic in t, which DOP853 integrates exactly
+    p = load("double_integrator")
+    for integ in (NativeIntegrator(*native_model(p), 2, 1), SampleIntegrator(p.rhs())):
+        integ.h = 1e-4
+        x = integ.advance(0.0, np.array([0.0, 0.0]), 0.5, np.array([1.0]), keep=True)
+        assert x == pytest.approx([0.125, 0.5], abs=1e-14)
+        assert integ.steps[0].t == 1e-4 and integ.steps[1].t_old == 1e-4
 
 
 @pytest.mark.parametrize("native", [True, False])
@@ -220,7 +276,7 @@ def test_native_integrator_attributes_mirror_the_python_one():
     assert y.tolist() == [1.0, 0.0] and y1 is not y
 
 
-def test_dense_output_from_native_kept_steps_equals_the_python_one():
+def test_dense_output_from_native_kept_steps_matches_a_tight_reference():
     p = load("pendulum")
     model_id, params = native_model(p)
     py = SampleIntegrator(p.rhs(), rtol=1e-10, atol=1e-12)
@@ -228,16 +284,24 @@ def test_dense_output_from_native_kept_steps_equals_the_python_one():
     x0, u = np.array([1.0, 0.5]), np.array([0.3])
     py.advance(0.0, x0, 0.3, u, keep=True)
     na.advance(0.0, x0, 0.3, u, keep=True)
-    assert len(na.steps) == len(py.steps) > 1
-    # the step sizes agree to ~1e-9 relative, not to rounding: the error estimate is a sum
-    # that cancels to ~1e-10 of its terms, so the order of the summation (numpy's BLAS
-    # against the C loop) shows in its last digits
-    for a, b in zip(na.steps, py.steps):
-        assert (a.t_old, a.t) == pytest.approx((b.t_old, b.t), rel=1e-8, abs=1e-15)
-    np.testing.assert_allclose(na.steps[-1].y, py.steps[-1].y, rtol=0, atol=1e-11)
+    assert len(na.steps) > 1 and steps_close(len(na.steps), len(py.steps))
+    # The kept steps tile the interval.  Their inner boundaries are not compared across the two
+    # integrators: the step sizes agree only to ~1e-6 relative (module docstring), which moves a
+    # boundary by ~1e-7 s, so the same instant may fall in different steps of the two.
+    for integ in (na, py):
+        assert integ.steps[0].t_old == 0.0 and integ.steps[-1].t == 0.3
+        assert all(a.t == b.t_old for a, b in zip(integ.steps, integ.steps[1:]))
+    ref = solve_ivp(lambda t, y: p.f(y, u), (0.0, 0.3), x0, method="DOP853", rtol=1e-13, atol=1e-15,
+                    dense_output=True)
+    # the 7th-order interpolant's error is of the order of the step's local error (Hairer,
+    # Norsett & Wanner II.6); three steps of at most atol + rtol |x| each: 1e-9 allows for both
+    tol = error_budget(py, 10, 1.0 + np.max(np.abs(ref.y)))
     dn, dp = na.dense(u), py.dense(u)
     for t in np.linspace(0.0, 0.3, 31):
-        np.testing.assert_allclose(dn(t), dp(t), rtol=0, atol=1e-10)
+        np.testing.assert_allclose(dn(t), ref.sol(t), rtol=0, atol=tol)
+        np.testing.assert_allclose(dp(t), ref.sol(t), rtol=0, atol=tol)
+    for integ in (na, py):
+        np.testing.assert_allclose(integ.steps[-1].y, ref.y[:, -1], rtol=0, atol=tol)
     # rebuilt from the C records on first access, then cached until the next call
     assert na.steps is na.steps
 
@@ -253,27 +317,38 @@ def test_backend_native_and_python_agree_sample_by_sample(name):
     b = SimBackend(p, rate, native=False)
     assert (a.integrator_kind, b.integrator_kind) == ("native", "python")
     xa, xb = a.start(x0)[1], b.start(x0)[1]
+    xr = x0.copy()
+    steps_a = steps_b = 0
     for k in range(300):
         ta, xa = a.step(law(k, xa) if feedback else law(k, xb))
         tb, xb = b.step(law(k, xb))
-        assert ta == tb
-        assert np.max(np.abs(xa - xb)) <= 1e-9
-        assert len(a.integrator.steps) == len(b.integrator.steps)
-    t = a.t - 0.5 / rate  # inside the last interval
-    np.testing.assert_allclose(a.dense()(t), b.dense()(t), rtol=0, atol=1e-9)
+        ur = np.clip(law(k, xr), -p.u_max, p.u_max)  # the backends saturate; so must the reference
+        assert ta == tb and ta == pytest.approx((k + 1) / rate, abs=1e-12)
+        xr_prev, xr = xr, reference_advance(p, k / rate, xr, ta, ur)
+        steps_a, steps_b = steps_a + len(a.integrator.steps), steps_b + len(b.integrator.steps)
+        tol = error_budget(b.integrator, max(steps_a, steps_b), 1.0 + np.max(np.abs(xr)))
+        assert np.max(np.abs(xa - xr)) <= tol and np.max(np.abs(xb - xr)) <= tol, (k, xa, xb, xr)
+    assert steps_close(steps_a, steps_b)
+    # the dense output inside the last interval, against the reference run to that instant
+    t = a.t - 0.5 / rate
+    x_mid = reference_advance(p, 299 / rate, xr_prev, t, ur)  # same start instant as the run
+    for sim in (a, b):
+        np.testing.assert_allclose(sim.dense()(t), x_mid, rtol=0, atol=tol)
 
 
 def test_backend_saturates_like_an_explicitly_clipped_python_run():
     p = load("rotary_pendulum")  # u_max = 20
     sim = SimBackend(p, 60)
     assert sim.integrator_kind == "native"
-    ref = SampleIntegrator(p.rhs())
     x = np.array([0.0, 0.0, math.pi - 0.3, 0.0])
     sim.start(x)
+    steps = 0
     for k, u in enumerate([55.0, -80.0, 12.0, 1e6, -20.0, np.inf]):
         _, xs = sim.step(np.array([u]))
-        x = ref.advance(k / 60, x, (k + 1) / 60, np.array([float(np.clip(u, -20.0, 20.0))]), keep=True)
-        np.testing.assert_allclose(xs, x, rtol=0, atol=1e-12)
+        x = reference_advance(p, k / 60, x, (k + 1) / 60, np.array([float(np.clip(u, -20.0, 20.0))]))
+        steps += len(sim.integrator.steps)
+        # unsaturated, one sample of 55 rad/s^2 instead of 20 moves theta1_dot by 0.58 rad/s
+        np.testing.assert_allclose(xs, x, rtol=0, atol=error_budget(sim.integrator, steps, 1 + np.max(np.abs(x))))
         assert sim.integrator.last_u.tolist() == [float(np.clip(u, -20.0, 20.0))]
     # a bound given to the backend, and one reassigned afterwards
     sim = SimBackend(p, 60, u_max=5.0)
@@ -292,11 +367,16 @@ def test_backend_saturates_like_an_explicitly_clipped_python_run():
 
 def test_backend_accepts_inputs_that_are_not_float64_arrays():
     p = load("pendulum")
-    for u in (0.5, [0.5], np.array([0.5], dtype=np.float32), np.array([[0.5]]), np.array([1, 0.5])[1:]):
-        a, b = SimBackend(p, 50, native=True), SimBackend(p, 50, native=False)
-        a.start(np.array([0.2, 0.0]))
-        b.start(np.array([0.2, 0.0]))
-        np.testing.assert_allclose(a.step(u)[1], b.step(u)[1], rtol=0, atol=1e-14)
+    x_ref = reference_advance(p, 0.0, np.array([0.2, 0.0]), 0.02, np.array([0.5]))
+    for native in (True, False):
+        got = []
+        for u in (0.5, [0.5], np.array([0.5], dtype=np.float32), np.array([[0.5]]), np.array([1, 0.5])[1:]):
+            s = SimBackend(p, 50, native=native)
+            s.start(np.array([0.2, 0.0]))
+            got.append(s.step(u)[1])
+            np.testing.assert_allclose(got[-1], x_ref, rtol=0, atol=error_budget(s.integrator, 10, 1.0))
+        # every form is the same input 0.5 (exact in float32 too), so one path gives one result
+        assert all(g.tolist() == got[0].tolist() for g in got)
     for native in (True, False):
         s = SimBackend(p, 50, native=native)
         s.start(np.zeros(2))

@@ -321,8 +321,10 @@ class NativeIntegrator:
     """:class:`SampleIntegrator` compiled: DOP853 over sample intervals on a C vector field.
 
     The same public interface (``advance``, ``h``, ``steps``, ``n_evals``, ``dense``), the
-    same steps (their sizes to about 1e-9 relative: the error estimate cancels, so the order of
-    its sums shows) and the same faults, with the plant's vector field evaluated in C.
+    same algorithm step for step and the same faults, with the plant's vector field evaluated
+    in C.  Not bit-identical to the Python path: the error estimate cancels, so the order of
+    its sums (a C loop here, the run-time BLAS kernel there) moves step sizes by up to ~1e-6
+    relative; the states agree to the integration tolerance (docs/plants.md has the figures).
     Build one with :meth:`for_plant`.  :attr:`sample` is the fused per-sample call that
     :class:`~dmdl.plants.sim.SimBackend` uses: clip the input to ``u_max``, integrate keeping the
     steps, check the result against ``divergence``; it returns a ``STATUS_*`` code.
