@@ -89,7 +89,8 @@ def run(x0, second, T: float, hold_for: float = 1.0):
 
 
 def test_up_down_gain_is_the_printed_one():
-    # Section 6.1 item 3 (the hold this manoeuvre starts from), SPEC 10
+    # Section 6.1 item 3 (the hold this manoeuvre starts from); the printed gain, re-derived
+    # independently by standard LQR (R = 1) on (3.12)
     assert np.allclose(k_updown(), [-0.1, -0.5582, -81.8311, -34.4866, 6.4736, 1.2933], atol=1e-3)
 
 

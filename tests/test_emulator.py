@@ -2,7 +2,7 @@
 
 Each test drives the emulator with a minimal host written here on top of the codec
 (:mod:`dmdl.io.framing`, :mod:`dmdl.io.protocol`) and checks what the protocol document
-(/work/shared/rig-protocol-v1.md) and the models say the device must do.  Timing tolerances
+(docs/protocol.md) and the models say the device must do.  Timing tolerances
 are generous: the machine is shared, and only the device's own clock (``device_time_us``) is
 exact.
 """

@@ -39,7 +39,8 @@ A_STAR_PRINTED = np.array(
 B_PRINTED = np.array([0, 1, 0, -0.1635, 0, -0.8493])
 K_UPUP = np.array([0.7, 2.18, 200, 79.2, -126, -27.4])
 EIG_PRINTED = np.array([-3.4682 + 0.5019j, -3.4682 - 0.5019j, -2.2113, -1.3882 + 2.3793j, -1.3882 - 2.3793j, -0.5776])
-# (3.14) up-up as printed (SPEC 11: a45, a63, a65, b4, b6 misprinted against the parameters)
+# (3.14) up-up as printed (a45, a63, a65, b4, b6 are misprints against the printed parameters;
+# see docs/plants.md, "Departures from the printed thesis")
 A_UPUP_PRINTED = np.array(
     [
         [0, 1, 0, 0, 0, 0],
@@ -63,7 +64,7 @@ def _match(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def test_up_up_printed_gain_gives_printed_poles_with_u_minus_kx():
-    # Section 5.5 / SPEC 10: eig(A* - b k) is the printed set: the convention is u = -k x.
+    # Section 5.5, re-derived independently: eig(A* - b k) is the printed set: the convention is u = -k x.
     poles = np.linalg.eigvals(A_STAR_PRINTED - np.outer(B_PRINTED, K_UPUP))
     assert _match(poles, EIG_PRINTED) < 1e-3
     # with u = +k x the same numbers are unstable: the sign is not a matter of taste
@@ -72,7 +73,7 @@ def test_up_up_printed_gain_gives_printed_poles_with_u_minus_kx():
 
 def test_up_up_standard_linearisation_is_unstable_under_the_same_gain():
     A, b = linearisation_314(0.0, 0.0)
-    # (3.14) at up-up from the printed parameters (SPEC 11 values)
+    # (3.14) at up-up from the printed parameters (the computed values, not the printed misprints)
     assert A[3, 2] == pytest.approx(5.649, abs=1e-3) and A[5, 4] == pytest.approx(30.33, abs=1e-2)
     assert b[3] == pytest.approx(-0.1640, abs=1e-4) and b[5] == pytest.approx(-0.8414, abs=1e-4)
     poles = np.linalg.eigvals(A - np.outer(b, K_UPUP))
@@ -91,7 +92,7 @@ def test_fla_weighted_reproduces_printed_A_star():
     # small eps converges to the limit like O(eps)
     for eps in (1e-3, 1e-5):
         assert np.abs(fla_weighted(A, b, double_pendulum_weight(eps)) - A_star).max() < 50 * eps
-    # with the misprinted (3.14) pair the rows differ in the second decimal (SPEC 11): the printed
+    # with the misprinted (3.14) pair the rows differ in the second decimal (the misprints): the printed
     # A* was computed from the correct model, not from the printed A
     A_mis = fla_weighted(A_UPUP_PRINTED, B_PRINTED, double_pendulum_weight(0.0))
     assert 0.01 < np.abs(A_mis - A_STAR_PRINTED).max() < 0.05

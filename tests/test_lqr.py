@@ -1,7 +1,8 @@
 """LQR (python-control's convention) and the thesis's Riccati equation (4.5).
 
-Reference values: SPEC section 10 ((3.22), Chapter 6 gains) and Example (4.30), whose Riccati
-residual is checked here by hand with integer arithmetic.
+Reference values: the closed-loop poles of (3.22) (thesis Section 3.4) and the Chapter 6 gains
+(Section 6.1, standard LQR with R = 1 on (3.12)), re-derived independently, and Example (4.30),
+whose Riccati residual is checked here by hand with integer arithmetic.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ def sorted_eigs(M):
 
 
 def test_eig_322_with_printed_K():
-    # SPEC 10: eig(A - bb'K) = {-0.1226 +/- 0.7449i, -1, -1.7549}; printed values are rounded
+    # (3.22), re-derived: eig(A - bb'K) = {-0.1226 +/- 0.7449i, -1, -1.7549}; printed values are rounded
     # to four decimals, so 1e-3.
     want = np.array([-1.7549, -1.0, -0.1226 - 0.7449j, -0.1226 + 0.7449j])
     got = sorted_eigs(A42 - np.outer(B42, thesis_gain(B42, K322)))
@@ -129,7 +130,7 @@ def test_chapter6_down_down_gain():
 
 
 def test_chapter6_up_down_and_down_up_gains():
-    # SPEC 10: up-down reproduces to the printed digits, down-up within 0.7 % (1 % here).
+    # Section 6.1, re-derived from (3.12): up-down reproduces to the printed digits, down-up within 0.7 % (1 % here).
     A, b = linearisation_314(0.0, np.pi)
     K, _, _ = lqr(A, b, np.diag([0.01, 0.02, 1, 0.1, 10, 1]), 1.0)
     assert np.allclose(K[0], K_UD, atol=5e-5, rtol=0)

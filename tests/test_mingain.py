@@ -28,16 +28,17 @@ def test_example_542_min_gain_is_sigma_stable_and_about_100(res542):
     assert r.converged
     poles = np.linalg.eigvals(A542 - np.outer(B542, r.k))
     assert poles.real.max() <= SIGMA + 1e-6
-    assert r.norm <= 101.0  # thesis: 100 (SPEC 11: the printed digits of k* are not sigma-stable)
+    assert r.norm <= 101.0  # thesis: 100 (a misprint in Example 5.4.2: the printed digits of k* are not sigma-stable)
     assert r.norm == pytest.approx(np.linalg.norm(r.k))
     assert np.array_equal(min_gain(A542, B542, SIGMA), r.k)
-    # the printed k* as printed: its slowest pole is near -0.25, not -0.93 (SPEC 11)
+    # the printed k* as printed: its slowest pole is near -0.25, not -0.93 (see docs/control.md,
+    # "Minimal-gain design (Section 5.4)")
     k_printed = np.array([-0.0009, -0.0042, 82.1, -2.6, -56.9, -4.5])
     assert np.linalg.eigvals(A542 - np.outer(B542, k_printed)).real.max() > -0.5
 
 
 def test_example_542_much_smaller_than_lqr(res542):
-    # standard LQR, R = 1, with the printed Q: ||k|| = 285.5, rate -0.907 (SPEC 11)
+    # standard LQR, R = 1, with the printed Q: ||k|| = 285.5, rate -0.907 (re-derived; printed 287.3, -0.93)
     Q = np.diag([20, 10, 400, 20, 1000, 40.0])
     P = sla.solve_continuous_are(A542, B542[:, None], Q, np.eye(1))
     k_lqr = (B542[None, :] @ P)[0]

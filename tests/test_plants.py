@@ -1,7 +1,9 @@
 """Tests of the plant catalogue, every model, and ``dmdl plants``.
 
-Reference values come from the thesis (equation numbers below), from SPEC.md sections 10/11,
-or from an independent computation written here: numpy's own linear solves of the printed
+Reference values come from the thesis (equation numbers below), from values re-derived
+independently from its printed parameters where the printed numbers are misprints (listed in
+docs/plants.md, "Departures from the printed thesis"), or from an independent computation
+written here: numpy's own linear solves of the printed
 linearisations (3.12)-(3.14), (5.3), (5.8), and Euler-Lagrange residuals of the printed
 Lagrangians, differentiated numerically.  Nothing is copied from the models' own output.
 """
@@ -202,8 +204,8 @@ def test_cart_pendulum_linearisation_4_2():
 
 
 def test_rotary_pendulum_reference_values():
-    """SPEC 11: at the top a43 = m2l2 g / I2 = 30.551, b4 = -m2l2 L1 / I2 = -1.4077 with the
-    corrected m2l2 = 0.109; hanging, the link swings at the rig's measured 0.88 Hz (Section 3.1)."""
+    """(3.16) corrected (docs/plants.md, "Departures from the printed thesis"): at the top
+    a43 = m2l2 g / I2 = 30.551, b4 = -m2l2 L1 / I2 = -1.4077 with the corrected m2l2 = 0.109; hanging, the link swings at the rig's measured 0.88 Hz (Section 3.1)."""
     p = load("rotary_pendulum")
     A, B = p.linearize("up")
     assert A[3, 2] == pytest.approx(0.109 * 9.81 / 0.035, rel=1e-12)
@@ -249,7 +251,8 @@ def test_rotary_double_matches_3_12_at_each_equilibrium(eq):
 
 
 def test_rotary_double_up_up_reference_values():
-    """SPEC 11: computed up-up entries (the printed (3.14) numbers are misprints), rel 1e-3."""
+    """Computed up-up entries (the printed (3.14) numbers are misprints; docs/plants.md,
+    "Departures from the printed thesis"), rel 1e-3."""
     A, B = load("rotary_double_pendulum").linearize("up_up")
     got = [A[3, 2], A[3, 4], A[5, 2], A[5, 4], B[3, 0], B[5, 0]]
     np.testing.assert_allclose(got, [5.649, -0.621, -4.535, 30.33, -0.1640, -0.8414], rtol=1e-3)

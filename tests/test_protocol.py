@@ -1,5 +1,5 @@
 """The rig protocol v1 codec: every message against the byte layout of the tables in
-/work/shared/rig-protocol-v1.md ("Host to device", "Device to host"), assembled by hand with
+docs/protocol.md ("Host to device", "Device to host"), assembled by hand with
 struct; type codes, status bits, fault names, sequence numbers, counts to angle.
 """
 

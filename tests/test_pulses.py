@@ -83,7 +83,7 @@ def test_dumbbell_parameters_of_theorem_2_3_1():
 
 @pytest.mark.parametrize("w", [10.0, 20.0, 50.0])
 def test_dumbbell_turns_pendulum_by_2pi(w):
-    # Thm 2.3.1: from rest at 0 to rest at 2 pi (SPEC 2: re-derivation < 1e-4 rad).
+    # Thm 2.3.1: from rest at 0 to rest at 2 pi (re-derived independently from Thm 2.3.1: < 1e-4 rad).
     x = run_exact(DumbbellTrain(omega=w), 2 * math.pi / w)
     assert abs(x[0] - 2 * math.pi) < 1e-4
     assert abs(x[1]) < 1e-4

@@ -4,7 +4,8 @@ Both laws act on the energy of the vertical link,
 
     E = (1/2) theta2dot^2 + cos theta2                                   (4.35), corrected
 
-(the printed (4.35) drops the square; SPEC section 11), which is 1 upright at rest and -1
+(the printed (4.35) drops the square, a misprint in the printed thesis; see docs/control.md,
+"Swing-up (Section 4.2)"), which is 1 upright at rest and -1
 hanging at rest, and is conserved under ``u = 0`` once ``theta1dot = 0``.
 
 * Cart pendulum (3.19)/(4.33), already normalised: ``dE/dt = u theta2dot cos theta2`` (4.36).

@@ -1,7 +1,7 @@
 """A rig emulator: the DEVICE side of rig protocol v1 over a pseudo-terminal or loopback TCP.
 
 :class:`RigEmulator` stands in for a pendulum rig's controller board
-(/work/shared/rig-protocol-v1.md) so that the host side of dmdl can be exercised without
+(docs/protocol.md) so that the host side of dmdl can be exercised without
 hardware: it simulates any catalogue plant (:func:`dmdl.plants.load`) in real time, answers
 HELLO with INFO, streams SAMPLE frames at its sample rate, obeys ARM / DISARM / COMMAND, runs
 the device watchdog and the safety limits, and can misbehave on purpose (byte drops and
@@ -32,7 +32,7 @@ The device, as emulated
   ``tau = 0.05 s`` and ``b = d(theta1_ddot)/du`` (1 on every motor-driven model of the thesis)
   decelerates at most at ``u_max`` and then holds ``theta1_dot = 0``.  Plants without a motor
   velocity get ``u = 0``.  COMMANDs are ignored (counted in ``commands_ignored``).
-* **Watchdog** (protocol "Timing and safety"): armed and no valid COMMAND for ``watchdog_ms``
+* **Watchdog** (docs/protocol.md, "Watchdogs"): armed and no valid COMMAND for ``watchdog_ms``
   since ARM or the last COMMAND: the device disarms, sets status bit 2 until the next ARM,
   and sends FAULT(1, 0).  The check runs on its own deadline, not only at sample ticks.
 * **Limits**: armed and ``|theta1| > limits[0]`` or ``|theta1_dot| > limits[1]`` at a sample:
@@ -57,7 +57,7 @@ sensor radio, while the motor was commanded over RS-485 at 8.3 kHz.  ``drop_rate
 ``corrupt_rate`` act per byte on the air (after the FIFO; a dropped byte still takes its wire
 time), on the direction(s) chosen by ``fault_direction`` (``"to_host"``, the default,
 ``"to_device"`` or ``"both"``); a corrupted byte is XORed with a random non-zero mask.  The
-preset ``link="thesis"`` is the double-pendulum rig's radio (SPEC section 9): 50 samples/s,
+preset ``link="thesis"`` is the double-pendulum rig's radio (thesis Section 3.2): 50 samples/s,
 10 ms latency, 12-bit counts, 19 200 bit/s, 180-byte buffer.  Not modelled: the radio's
 half-duplex turn-around, preamble and TX hold-off (folded into the latency).
 
@@ -130,7 +130,7 @@ from dmdl.plants.integrate import NativeIntegrator, SampleIntegrator
 FloatArray = NDArray[np.float64]
 
 LINK_PRESETS: Mapping[str, Mapping[str, float | int]] = {
-    # The double pendulum's radio (Section 3.2, SPEC section 9): 50 readings/s, ~10 ms delay,
+    # The double pendulum's radio (thesis Section 3.2): 50 readings/s, ~10 ms delay,
     # 12-bit ADC, RS-232 at 19.2 kbit/s, a 180-byte FIFO that drops bytes on overrun.
     "thesis": {"rate_hz": 50, "latency_s": 0.010, "adc_bits": 12, "baud": 19200, "rx_buffer": 180},
 }

@@ -2,7 +2,7 @@
 
 A frame on the wire is ``COBS(body + crc) + b"\\x00"`` where ``body`` is type (u8), seq (u16)
 and the payload, and ``crc`` is the little-endian CRC-16/CCITT-FALSE of ``body``
-(docs/rig.md, /work/shared/rig-protocol-v1.md, "Framing" and "Frame").  Decoded frames
+(docs/protocol.md, "Framing" and "Frame layout").  Decoded frames
 (body + crc) are at most :data:`MAX_FRAME` = 64 bytes.  Nothing here knows the message
 types; :mod:`dmdl.io.protocol` does.
 

@@ -1,4 +1,4 @@
-"""The message codec of the rig protocol v1 (docs/rig.md; /work/shared/rig-protocol-v1.md).
+"""The message codec of the rig protocol v1 (docs/protocol.md; the host's side: docs/rig.md).
 
 Each message is a frozen dataclass with its type code in ``TYPE``; :func:`encode` turns a
 message and a sequence number into a complete wire frame (COBS, CRC and delimiter included)

@@ -67,7 +67,8 @@ class Plant:
     param_doc: ClassVar[Mapping[str, str]] = {}
     default_u_max: ClassVar[tuple[float, ...]] = (1.0,)
     departures: ClassVar[tuple[str, ...]] = ()
-    """Where the model departs from the printed thesis (SPEC section 11), for docs and `dmdl plants`."""
+    """Where the model departs from the printed thesis, for docs and `dmdl plants` (listed in
+    docs/plants.md, "Departures from the printed thesis")."""
 
     def __init__(self, *, u_max: float | ArrayLike | None = None, **params: float) -> None:
         unknown = [k for k in params if k not in self.defaults]

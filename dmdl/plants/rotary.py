@@ -17,9 +17,10 @@ class RotaryPendulum(Plant):
     ``theta1ddot = u`` and
     ``I2 theta2ddot - (1/2) I2 sin(2 theta2) theta1dot^2 - m2l2 g sin theta2 = -u m2l2 L1 cos theta2``.
 
-    Two departures from the printed thesis (SPEC section 11): the centrifugal term carries its
-    ``theta1dot^2`` (as in the double-pendulum model (3.9), of which (3.16) is the restriction),
-    and ``m2l2 = 0.109`` rather than the printed 0.0109, which is what the rig's measured
+    Two departures from the printed thesis (misprints in (3.16) and its parameters, thesis
+    Section 3.4; see docs/plants.md, "Departures from the printed thesis"): the centrifugal
+    term carries its ``theta1dot^2`` (as in the double-pendulum model (3.9), of which (3.16)
+    is the restriction), and ``m2l2 = 0.109`` rather than the printed 0.0109, which is what the rig's measured
     0.88 Hz natural frequency and the printed ``b4 = -3.116`` imply.  Consequently the
     linearisation at the top is ``a43 = m2l2 g / I2 = 30.55`` (not ``1 + ...`` = 31.57, which
     comes from linearising the misprinted term) and ``b4 = -m2l2 L1 / I2 = -1.408``.

@@ -235,7 +235,8 @@ class RotaryDoublePendulum(TwoLinkPlant):
     The four equilibria (3.12) are ``down_down``, ``down_up``, ``up_down``, ``up_up``: first word
     link 2, second word link 3.  The linearisation is analytic at every point and reduces to
     (3.12)-(3.14) at the equilibria; at ``up_up`` it gives ``a43 = 5.649, a45 = -0.621,
-    a63 = -4.535, a65 = 30.33, b4 = -0.1640, b6 = -0.8414`` (SPEC section 11).
+    a63 = -4.535, a65 = 30.33, b4 = -0.1640, b6 = -0.8414`` (the printed (3.14) up-up numbers are
+    misprints; see docs/plants.md, "Departures from the printed thesis").
 
     The input bound (50 rad/s^2) is a choice of this package: the thesis gives none.
     """
