@@ -5,7 +5,7 @@ The host is the CLI in a subprocess, exactly as a user runs it; the device is th
 pseudo-terminal with the thesis's link preset (``link="thesis"``: 10 ms latency, 12-bit counts,
 19 200 baud, a 180-byte FIFO) at the script's 60 Hz.  What the device saw is read off the
 emulator (its counters, its event log and the frames it sent, decoded here independently of
-:mod:`dmdl.io` from the protocol document /work/shared/rig-protocol-v1.md); what the host did is
+:mod:`dmdl.io` from the protocol document docs/protocol.md); what the host did is
 read off its exit code, its ``--json`` summary and its ``--log``.
 
 Timing bounds are measured on the device's clock where the protocol fixes them (the host
@@ -197,7 +197,10 @@ def test_swingup_on_the_thesis_link_as_in_simulation(rig, tmp_path):
     check_no_traceback(err)
     s = strict_json(out)
     assert s["status"] == "completed" and s["fault"] is None
-    assert s["duration_s"] == pytest.approx(20.0, abs=1e-6)  # run ... for 20 s
+    # run ... for 20 s: the first sample at or after 20 s, which is later by the samples a busy
+    # host skipped (the loop runs on the device's clock and takes the newest SAMPLE)
+    late = s["link"]["late_samples"]
+    assert 20.0 - 1e-6 <= s["duration_s"] <= 20.0 + late * PERIOD + 1e-6, (s["duration_s"], late)
 
     # the same string of atoms, ended the same ways, as the simulated run of the same script
     # (the pump's phases may differ: 12-bit counts and 22 ms of link delay change its pulses)

@@ -1,7 +1,7 @@
 """The host side of the rig protocol v1: transport, velocity tracker and RigBackend.
 
 Runs on ``loop://`` and on a pseudo-terminal (os.openpty) with a minimal fake device written
-here from /work/shared/rig-protocol-v1.md: a thread that answers HELLO with INFO (optionally only
+here from docs/protocol.md: a thread that answers HELLO with INFO (optionally only
 after a few HELLOs, as a board that resets when the port opens), ACKs ARM and DISARM, and
 streams SAMPLEs at its rate.  No hardware.
 """
@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from dmdl.errors import LinkError, ParameterError, PlantFault, ShapeError, UnknownNameError
-from dmdl.io.framing import FrameDecoder, cobs_encode
+from dmdl.io.framing import FrameDecoder, cobs_encode, encode_frame
 from dmdl.io.protocol import (
     Ack,
     Arm,
@@ -54,7 +54,7 @@ class FakeDevice(threading.Thread):
 
     def __init__(self, *, channels=1, adc_bits=12, rate_hz=50, watchdog_ms=100, u_max=20.0, name="fake",
                  ignore_hellos=0, silent_after=None, fault_after=None, fault=(2, 0), hangup_after=None,
-                 counts=None):
+                 counts=None, clock=None, repeat_every=None, info_payload=None):
         super().__init__(daemon=True)
         self.master, self.slave = os.openpty()
         self.path = os.ttyname(self.slave)
@@ -66,6 +66,12 @@ class FakeDevice(threading.Thread):
         self.fault = fault
         self.hangup_after = hangup_after
         self.counts = counts or (lambda k: (2048,) * channels)
+        # clock(k, t_us) -> device_time_us of the k-th SAMPLE (a hostile clock); repeat_every:
+        # every n-th frame is sent twice with the same seq; info_payload: raw INFO payload bytes
+        self.clock = clock
+        self.repeat_every = repeat_every
+        self.info_payload = info_payload
+        self.frames_out = 0
         self.received: list[tuple[float, object]] = []
         self.hellos = 0
         self.armed = False
@@ -79,7 +85,14 @@ class FakeDevice(threading.Thread):
         self.closed = False
 
     def send(self, msg):
-        os.write(self.master, encode(msg, self.seq))
+        frame = encode(msg, self.seq)
+        if isinstance(msg, Info) and self.info_payload is not None:
+            body = bytes([0x81]) + self.seq.to_bytes(2, "little") + self.info_payload
+            frame = encode_frame(body)
+        os.write(self.master, frame)
+        self.frames_out += 1
+        if self.repeat_every and self.frames_out % self.repeat_every == 0:
+            os.write(self.master, frame)  # a duplicated frame: same seq, same content
         self.seq = (self.seq + 1) & 0xFFFF
 
     def hang_up(self):
@@ -141,6 +154,8 @@ class FakeDevice(threading.Thread):
         u = self.commands[-1] if self.commands else 0.0
         status = (1 if self.armed else 0) | (2 if abs(u) > self.info.u_max else 0)
         t_us = int(self.samples_sent * self.period * 1e6) & 0xFFFFFFFF
+        if self.clock is not None:
+            t_us = self.clock(self.samples_sent, t_us) & 0xFFFFFFFF
         self.send(Sample(t_us, status, 0.01 * self.samples_sent, u, tuple(self.counts(self.samples_sent))))
         self.samples_sent += 1
         self.last_sample_sent = time.monotonic()
@@ -212,13 +227,15 @@ def test_transport_loop_round_trip_with_garbage():
 
 def test_transport_counts_seq_gaps():
     with open_transport("loop://") as tr:
-        for seq in (5, 6, 9, 65535, 0):  # 7 and 8 missing, then 10..65534
+        # 7 and 8 missing, then 10..65534 in three runs (each shorter than 32768: a longer
+        # jump reads as a frame from behind, a duplicate or reordered one) and the wrap to 0
+        for seq in (5, 6, 9, 20000, 40000, 65535, 0):
             tr.port.write(encode(Ack(2), seq))
         n = 0
         while tr.recv(0.05) is not None:
             n += 1
-        assert n == 5
-        assert tr.rx_dropped == 2 + (65535 - 10)
+        assert n == 7
+        assert tr.rx_dropped == 2 + (65535 - 10 - 2) and tr.rx_stale == 0
 
 
 @pytest.mark.parametrize("url", ["nosuch://x", "http://localhost:1"])
@@ -422,8 +439,12 @@ def test_run_one_command_per_sample(device_factory):
             t, x = rig.step(u)
             times.append(t)
         stats = rig.link_stats()
-    # The device's clock: one period per step.
-    assert np.allclose(np.diff(times), 0.02, atol=1e-6)
+    # The device's clock: one period per step, unless the host fell behind (a loaded machine
+    # can stall this process for a few periods); it then skips to the newest SAMPLE and counts
+    # each one it skipped, so the steps are whole periods and the skipped ones add up.
+    periods = np.diff(times) / 0.02
+    assert np.allclose(periods, np.round(periods), atol=1e-4) and periods.min() >= 1 - 1e-4
+    assert int(np.round(periods).sum()) - len(inputs) == stats["late_samples"]
     # Saturated to u_max = 10 before sending; one COMMAND per SAMPLE.
     assert dev.commands[:3] == [3.0, -10.0, 10.0]
     assert len(dev.commands) == len(inputs) and max(abs(u) for u in dev.commands) <= 10.0
@@ -553,3 +574,101 @@ def test_parse_offsets_names_units_and_errors():
         parse_offsets(["theta2=0", "theta2=1"], single)
     with pytest.raises(ParameterError, match="rotary plant"):
         parse_offsets(["theta2=0"], load("pendulum"))
+
+
+# -- a device clock the loop cannot run on, and other hostile links ------------------------
+
+def _run_steps(rig, n):
+    rig.open()
+    rig.start()
+    for _ in range(n):
+        rig.step(0.5)
+
+
+@pytest.mark.parametrize(
+    "clock, match",
+    [
+        (lambda k, t: min(t, 200_000), "stood still"),  # freezes at 0.2 s
+        (lambda k, t: 5, "stood still"),  # reads 5 us every time
+        (lambda k, t: t - 40_000 if k == 12 else t, "went backwards"),
+        (lambda k, t: 0xFFFFFFFF if k == 12 else t, "ran ahead|went backwards"),  # one wild SAMPLE
+        (lambda k, t: t + 4_000_000_000 if k >= 12 else t, "ran ahead"),  # a jump that stays
+        (lambda k, t: 3 * t, "ran ahead"),  # a clock at three times the rate
+        (lambda k, t: int(t * 0.55), "fell behind"),  # a clock at 0.55 times the rate
+    ],
+    ids=["frozen", "constant", "backwards", "wild-sample", "jump", "fast", "slow"],
+)
+def test_a_broken_device_clock_is_a_link_fault_that_disarms(device_factory, clock, match):
+    dev = device_factory(clock=clock)
+    with rig_for(dev, use_model=False) as rig:
+        with pytest.raises(PlantFault, match=rf"link fault, the device clock ({match}).*disarmed") as e:
+            _run_steps(rig, 200)  # 4 s at 50 Hz: every case faults well before
+        assert not rig.running
+    assert dev.got(Disarm), "DISARM must go out on a clock fault"
+    assert len(dev.commands) < 200
+    assert "device time" in str(e.value) or "SAMPLE at" in str(e.value)
+
+
+def test_a_good_clock_across_its_u32_wrap_is_accepted(device_factory):
+    # 71.6 minutes into the device's life: its microsecond counter wraps during the run
+    dev = device_factory(clock=lambda k, t: t + 0xFFFFFFFF - 100_000)
+    with rig_for(dev, use_model=False) as rig:
+        rig.open()
+        t0, _ = rig.start()
+        for _ in range(20):
+            t, _ = rig.step(0.0)
+    assert t - t0 == pytest.approx(20 * 0.02, abs=1e-5)
+
+
+def test_duplicated_frames_are_dropped_not_counted_as_65535_lost(device_factory):
+    dev = device_factory(repeat_every=3)
+    with rig_for(dev, use_model=False) as rig:
+        _run_steps(rig, 30)
+        stats = rig.link_stats()
+    assert stats["dropped_frames"] == 0
+    assert stats["stale_frames"] >= 8  # one in three frames came twice
+    assert stats["commands_sent"] == 30
+
+
+def test_transport_counts_reordered_frames_as_stale():
+    with open_transport("loop://") as tr:
+        for seq in (0, 1, 3, 2, 4, 4, 5):  # 2 arrives after 3; 4 twice
+            tr.port.write(encode_frame(bytes([0x83, seq & 0xFF, seq >> 8, 0x02])))
+        got = []
+        while (r := tr.recv(0.05)) is not None:
+            got.append(r.seq)
+        assert got == [0, 1, 3, 4, 5]
+        assert tr.rx_dropped == 1  # 2 was missing when 3 came; it is stale when it arrives
+        assert tr.rx_stale == 2
+
+
+@pytest.mark.parametrize(
+    "name, match",
+    [(b"caf\xc3\xa9", "INFO name: expected ASCII bytes"), (b"n" * 17, "INFO: expected a payload of")],
+    ids=["not-ascii", "too-long"],
+)
+def test_an_unreadable_info_is_named_not_taken_for_silence(device_factory, name, match):
+    import struct
+
+    payload = struct.pack("<BBBBHHf", 1, 1, 12, 0, 50, 100, 20.0) + name
+    dev = device_factory(info_payload=payload)
+    rig = rig_for(dev)
+    t = time.monotonic()
+    with pytest.raises(LinkError, match=rf"answered HELLO with an INFO that is not protocol v1: {match}") as e:
+        rig.open()
+    assert "is the board powered" not in str(e.value)
+    assert time.monotonic() - t < 1.5  # said at the first bad INFO, not after the 2 s timeout
+
+
+def test_the_latency_summary_is_bounded(device_factory, monkeypatch):
+    import dmdl.io.rig as rig_mod
+
+    monkeypatch.setattr(rig_mod, "LATENCY_WINDOW", 16)
+    dev = device_factory(rate_hz=200)
+    with rig_for(dev, use_model=False, u_max=10.0) as rig:
+        _run_steps(rig, 60)
+        assert rig._latencies.shape == (16,)  # a ring, not a list growing with the run
+        stats = rig.link_stats()
+    lat = stats["latency_ms"]
+    assert stats["commands_sent"] == 60
+    assert 0 <= lat["median"] <= lat["p99"] <= lat["max"]

@@ -32,6 +32,7 @@ from dmdl.io.protocol import (
     FAULT_FRAME_ERRORS,
     ARM,
     DISARM,
+    INFO,
     PROTO_VERSION,
     Ack,
     Arm,
@@ -58,6 +59,25 @@ DISARM_ACK_WAIT = 0.2
 
 DRAIN_LIMIT = 0.05
 """Seconds ``start()`` spends at most reading the SAMPLEs queued since the handshake."""
+
+CLOCK_MIN_STEP = 0.5
+"""A SAMPLE's device time must move on by at least this many sample periods from the last one
+(the device sends one SAMPLE per period; a frame lost on the way only makes the step longer)."""
+
+CLOCK_SLACK_PERIODS = 5
+"""How far (in sample periods, and at least :data:`CLOCK_SLACK_MIN` s) the device's clock may
+run ahead of the host's, or fall behind it at a SAMPLE read without a backlog, before the host
+calls the device clock broken."""
+
+CLOCK_SLACK_MIN = 0.1
+"""The least slack (s) between the two clocks: USB and OS scheduling delay a frame by tens of ms."""
+
+CLOCK_DRIFT = 2e-3
+"""The relative drift allowed between the two clocks on top of the slack (a crystal drifts by
+1e-4 at most; a ceramic resonator by 5e-3: use a crystal)."""
+
+LATENCY_WINDOW = 65536
+"""The latency summary (median, p99) covers the last this many COMMANDs; the maximum covers all."""
 
 _TWO_PI = 2.0 * math.pi
 
@@ -209,7 +229,9 @@ class RigBackend:
         self._t_us_prev: int | None
         self._t_wraps: int
         self._t_last: float
-        self._latencies: list[float]
+        self._clock_origin: tuple[float, float] | None
+        self._latencies: NDArray[np.float64]
+        self._latency_max: float
         self.sample_gaps: int
         self.max_gap: float
         self.commands_sent: int
@@ -303,8 +325,8 @@ class RigBackend:
             t_cmd = time.monotonic()
             tr.send(Command(value))
             self._u_held = value
+            self._record_latency(t_cmd - self.t_last_sample_received)
             self.commands_sent += 1
-            self._latencies.append(t_cmd - self.t_last_sample_received)
         except LinkError as e:
             self._fail(f"link lost ({e})", e)
 
@@ -441,6 +463,7 @@ class RigBackend:
                 # FAULTs of a disarmed rig (frame errors) and ACKs change nothing here.
         except LinkError as e:
             raise PlantFault(f"rig {self._name()}: link lost while disarmed ({e})") from e
+        self._check_clock_rate()
         self.samples += 1
         return self._state()
 
@@ -484,22 +507,24 @@ class RigBackend:
     def link_stats(self) -> dict[str, Any]:
         """Link statistics since ``start()``.
 
-        ``latency_ms`` (median, p99, max from SAMPLE received to COMMAND sent), ``sample_gaps``
+        ``latency_ms`` (median, p99 over the last :data:`LATENCY_WINDOW` COMMANDs, max over
+        all, from SAMPLE received to COMMAND sent), ``sample_gaps``
         (intervals between received SAMPLEs longer than 1.5 periods) and ``max_gap_ms``,
         ``crc_errors``, ``cobs_errors``, ``length_errors``, ``protocol_errors`` (bad frames from
-        the device), ``dropped_frames`` (gaps in the device's sequence numbers),
+        the device), ``dropped_frames`` (gaps in the device's sequence numbers), ``stale_frames``
+        (duplicated or reordered device frames, dropped),
         ``commands_sent``, ``samples``, ``late_samples`` (samples the host was too slow for:
         skipped, the latest one used), ``clamped`` (SAMPLEs saying the device clamped the last
         COMMAND), ``hellos``, ``disarm_acked``.
         """
-        lat = np.asarray(self._latencies, dtype=float) * 1e3
+        lat = self._latencies[: min(self.commands_sent, LATENCY_WINDOW)] * 1e3
         lat = lat[np.isfinite(lat)]
         latency: dict[str, float | None]
         if lat.size:
             latency = {
                 "median": float(np.median(lat)),
                 "p99": float(np.percentile(lat, 99)),
-                "max": float(lat.max()),
+                "max": max(float(lat.max()), self._latency_max * 1e3),
             }
         else:
             latency = {"median": None, "p99": None, "max": None}  # no COMMAND sent: JSON null
@@ -514,6 +539,7 @@ class RigBackend:
             "length_errors": tr_stats.get("length_errors", 0) - base.get("length_errors", 0),
             "protocol_errors": tr_stats.get("protocol_errors", 0) - base.get("protocol_errors", 0),
             "dropped_frames": tr_stats.get("rx_dropped", 0) - base.get("rx_dropped", 0),
+            "stale_frames": tr_stats.get("rx_stale", 0) - base.get("rx_stale", 0),
             "commands_sent": self.commands_sent,
             "samples": self.samples,
             "late_samples": self.late_samples,
@@ -545,6 +571,13 @@ class RigBackend:
                 # The board may have reset: its sequence numbers start afresh here.
                 tr.reset_rx_seq()
                 return r.msg
+            bad = tr.last_protocol_error
+            if bad is not None and bad[0] == INFO:
+                # the board answers, but its INFO is not one this host can read: say why
+                raise LinkError(
+                    f"rig on {self.url} answered HELLO with an INFO that is not protocol v1: {bad[1]} "
+                    f"(see docs/protocol.md, INFO)"
+                )
             if time.monotonic() >= deadline:
                 raise LinkError(
                     f"no INFO from {self.url} within {self.hello_timeout:g} s ({self._hellos} HELLOs sent at "
@@ -564,7 +597,9 @@ class RigBackend:
                 f"it has {info.channels} link channel(s), the plant {self.plant.name!r} needs {self.channels} ({links})"
             )
         if abs(info.sample_rate_hz - self.rate_hz) > 1e-9 * self.rate_hz:
-            problems.append(f"it samples at {info.sample_rate_hz} Hz, the script runs at {self.rate_hz:g} Hz")
+            problems.append(f"it samples at {info.sample_rate_hz} Hz, the script runs at {self.rate_hz:g} Hz "
+                            f"(give the script `rate {info.sample_rate_hz} Hz`, or the emulator "
+                            f"`dmdl rig-emulator --rate {self.rate_hz:g}`)")
         # INFO's u_max is an f32: allow its rounding, never more.
         if not self.u_max <= float(info.u_max) * (1.0 + 2.0**-23):
             problems.append(f"the script's u_max {self.u_max:g} exceeds the rig's u_max {info.u_max:g}")
@@ -665,6 +700,7 @@ class RigBackend:
             elif isinstance(msg, Info):
                 self._fail(f"rig {self._name()} sent INFO while running: the board reset?")
             # ACKs and echoed host frames are of no interest here.
+        self._check_clock_rate()  # the newest SAMPLE, read with no backlog left
         self.samples += 1
         return self._state()
 
@@ -674,10 +710,13 @@ class RigBackend:
                 f"rig {self._name()}: SAMPLE with {len(s.counts)} count(s), INFO announced {self.channels}"
             )
         # Device time: u32 microseconds, unwrapped across its 71.6-minute wrap.
+        wraps = self._t_wraps
         if self._t_us_prev is not None and s.device_time_us < self._t_us_prev - (1 << 31):
-            self._t_wraps += 1
+            wraps += 1
+        t = (wraps * (1 << 32) + s.device_time_us) * 1e-6
+        self._check_clock(t)
+        self._t_wraps = wraps
         self._t_us_prev = s.device_time_us
-        t = (self._t_wraps * (1 << 32) + s.device_time_us) * 1e-6
         bits = self.info.adc_bits if self.info is not None else 16
         raw = np.array([counts_to_angle(c, bits) for c in s.counts]) - self.offsets
         if self._angles is None:
@@ -698,6 +737,56 @@ class RigBackend:
         self.t_last_sample_received = t_rx
         self.last_sample = s
         self._t_last = t
+
+    def _check_clock(self, t: float) -> None:
+        """Each SAMPLE's device time must move on by at least :data:`CLOCK_MIN_STEP` periods.
+
+        The loop runs on the device's clock: one that stands still or goes backwards would
+        never end a run (a link fault: DISARM, raise).  A step may be longer than a period (a
+        frame lost on the way); how much longer is for :meth:`_check_clock_rate`.
+        """
+        if not math.isfinite(self._t_last):
+            return
+        step = t - self._t_last
+        if step < CLOCK_MIN_STEP * self.period:
+            did = "went backwards" if step < 0 else "stood still" if step == 0 else "moved on too little"
+            self._clock_fault(
+                f"the device clock {did}: a SAMPLE at {t:.6f} s after one at {self._t_last:.6f} s "
+                f"(expected one sample period, {self.period * 1e3:g} ms, later)"
+            )
+
+    def _check_clock_rate(self) -> None:
+        """At the newest SAMPLE, read with no backlog: device time and host time must agree.
+
+        Both are counted from the first such SAMPLE. A SAMPLE read without a backlog is
+        delayed by the link and the OS only, so the two clocks differ by the slack at most:
+        more, and the device clock jumped, runs at the wrong rate, or froze while its SAMPLEs
+        still come (a link fault: DISARM, raise).  SAMPLEs read from a backlog (the host was
+        late) are not compared: their delay is the host's, not the clock's.
+        """
+        t, rx = self._t_last, self.t_last_sample_received
+        if not (math.isfinite(t) and math.isfinite(rx)):
+            return
+        if self._clock_origin is None:
+            self._clock_origin = (t, rx)
+            return
+        t0, rx0 = self._clock_origin
+        dev, host = t - t0, rx - rx0
+        slack = max(CLOCK_SLACK_PERIODS * self.period, CLOCK_SLACK_MIN) + CLOCK_DRIFT * max(host, 0.0)
+        if dev - host > slack:
+            self._clock_fault(
+                f"the device clock ran ahead of the host's: {dev:.3f} s of device time in {host:.3f} s "
+                "(a jump, or a clock at the wrong rate)"
+            )
+        if host - dev > slack:
+            self._clock_fault(
+                f"the device clock fell behind the host's: {dev:.3f} s of device time in {host:.3f} s "
+                "(a stuck or slow clock)"
+            )
+
+    def _clock_fault(self, what: str) -> None:
+        self._disarm_quietly()
+        raise PlantFault(f"rig {self._name()}: link fault, {what}; disarmed")
 
     def _model_acc(self, dt: float) -> NDArray[np.float64] | None:
         """The links' accelerations by the plant's model over the step of ``dt`` s since the
@@ -749,10 +838,19 @@ class RigBackend:
         self._t_us_prev = None
         self._t_wraps = 0
         self._t_last = math.nan
+        self._clock_origin = None
         self._estimator = AlphaBetaVelocity(self.channels, self._estimator.bandwidth_hz)
 
+    def _record_latency(self, seconds: float) -> None:
+        # a ring of the last LATENCY_WINDOW values: a long run keeps a bounded summary
+        if not math.isfinite(seconds):
+            return
+        self._latencies[self.commands_sent % LATENCY_WINDOW] = seconds
+        self._latency_max = max(self._latency_max, seconds)
+
     def _reset_stats(self) -> None:
-        self._latencies = []
+        self._latencies = np.full(LATENCY_WINDOW, np.nan)
+        self._latency_max = 0.0
         self.sample_gaps = 0
         self.max_gap = 0.0
         self.commands_sent = 0

@@ -1,16 +1,18 @@
 """Byte transports for the rig protocol v1, over pyserial's URL handlers.
 
-:func:`open_transport` accepts what ``serial.serial_for_url`` accepts: a device path
+:func:`open_transport` accepts what a rig needs of ``serial.serial_for_url``: a device path
 (``/dev/ttyACM0``, ``COM3``), ``loop://`` (a loopback, for tests), ``socket://host:port``
-(a raw TCP byte stream: an emulator or a serial-to-network bridge) and ``rfc2217://host:port``
-(a Telnet COM-port server).  The :class:`Transport` it returns sends messages with the
+(a raw TCP byte stream: dmdl's emulator or a serial-to-network bridge) and
+``rfc2217://host:port`` (a Telnet COM-port server).  pyserial's other handlers are refused:
+``spy://`` writes a trace to any file named in the URL, ``hwgrep://`` opens whichever port first
+matches a pattern (possibly another board), ``alt://`` picks an implementation class by name.  The :class:`Transport` it returns sends messages with the
 host-to-device sequence number and reads decoded messages with a timeout; every error of the
 port becomes a :class:`~dmdl.errors.LinkError` saying what happened.
 """
 
 from __future__ import annotations
 
-__all__ = ["Transport", "Received", "open_transport", "URL_FORMATS", "DEFAULT_POLL"]
+__all__ = ["Transport", "Received", "open_transport", "URL_FORMATS", "DEFAULT_POLL", "STALE_GAP"]
 
 import threading
 import time
@@ -34,7 +36,18 @@ URL_FORMATS = (
 DEFAULT_POLL = 0.005
 """Seconds one blocking read of the port waits at most; :meth:`Transport.recv` loops on it."""
 
-_SCHEMES = ("loop", "socket", "rfc2217", "spy", "hwgrep", "alt", "cp2110")
+STALE_GAP = 0x8000
+"""A device sequence number this many or more (mod 65536) past the newest one is taken as
+behind it, i.e. a duplicated or reordered frame: more than 32,767 frames lost in a row would
+have tripped the host watchdog long before."""
+
+_SCHEMES = ("loop", "socket", "rfc2217")
+_REFUSED = {
+    "spy": "it writes a trace of the link to the file its URL names",
+    "hwgrep": "it opens whichever port first matches a pattern, possibly another board",
+    "alt": "it chooses a serial implementation class by name",
+    "cp2110": "it needs the hid package and is not a rig link dmdl supports",
+}
 
 
 @dataclass(frozen=True)
@@ -59,7 +72,10 @@ class Transport:
     ----------
     decoder : the :class:`~dmdl.io.framing.FrameDecoder` with its error counters
     protocol_errors : frames with a good CRC that are not v1 messages (dropped)
+    last_protocol_error : ``(type byte, reason)`` of the last such frame, or None
     rx_dropped : device frames missing by sequence number (gaps in the device's seq)
+    rx_stale : device frames dropped because their sequence number repeats or is behind the
+        newest one received (a duplicated or reordered frame: its measurement is old news)
     frames_sent : frames written
     """
 
@@ -69,7 +85,9 @@ class Transport:
         self.decoder = FrameDecoder()
         self.seq = SeqCounter()
         self.protocol_errors = 0
+        self.last_protocol_error: tuple[int, str] | None = None
         self.rx_dropped = 0
+        self.rx_stale = 0
         self.frames_sent = 0
         self._last_rx_seq: int | None = None
         self._queue: deque[Received] = deque()
@@ -163,11 +181,18 @@ class Transport:
         for body in self.decoder.feed(data):
             try:
                 seq, msg = decode(body)
-            except ProtocolError:
+            except ProtocolError as e:
                 self.protocol_errors += 1
+                self.last_protocol_error = (body[0] if body else -1, str(e))
                 continue
             if self._last_rx_seq is not None:
-                self.rx_dropped += seq_gap(self._last_rx_seq, seq)
+                gap = seq_gap(self._last_rx_seq, seq)
+                if gap >= STALE_GAP:
+                    # the same number again, or one behind the newest: a duplicated or
+                    # reordered frame, not 65,535 lost ones; drop it and keep the newest
+                    self.rx_stale += 1
+                    continue
+                self.rx_dropped += gap
             self._last_rx_seq = seq
             self._queue.append(Received(seq, msg, now))
 
@@ -194,6 +219,7 @@ class Transport:
             **self.decoder.stats(),
             "protocol_errors": self.protocol_errors,
             "rx_dropped": self.rx_dropped,
+            "rx_stale": self.rx_stale,
             "frames_sent": self.frames_sent,
         }
 
@@ -224,8 +250,15 @@ def open_transport(url: str, baud: int = 115200, timeout: float = DEFAULT_POLL) 
     if not (isinstance(timeout, (int, float)) and timeout > 0):
         raise ParameterError(f"transport timeout: expected a positive number of seconds, got {timeout!r}")
     scheme, sep, _ = url.partition("://")
+    if sep and scheme.lower() in _REFUSED:
+        raise LinkError(
+            f"rig URL {url!r}: pyserial's {scheme.lower()}:// is refused ({_REFUSED[scheme.lower()]}); "
+            f"expected {'; '.join(URL_FORMATS)}"
+        )
     if sep and scheme.lower() not in _SCHEMES:
         raise LinkError(f"rig URL {url!r}: unknown scheme {scheme!r}; expected {'; '.join(URL_FORMATS)}")
+    if any(ord(c) < 32 or ord(c) == 127 for c in url):
+        raise LinkError(f"rig URL {url!r}: control characters are not part of a device path or URL")
     try:
         port = serial.serial_for_url(url, baudrate=baud, timeout=timeout, write_timeout=1.0)
     except ValueError as e:
