@@ -10,7 +10,7 @@ from scipy.integrate import solve_ivp
 
 from dmdl.errors import PlantFault
 from dmdl.plants import load
-from dmdl.plants.integrate import SampleIntegrator
+from dmdl.plants.integrate import MAX_STEPS_PER_SAMPLE, NativeIntegrator, SampleIntegrator, StepBudgetExceeded
 from dmdl.plants.sim import SimBackend
 
 
@@ -83,3 +83,54 @@ def test_step_count_is_about_one_per_sample_at_control_rates():
     for k in range(120):
         x = si.advance(k / 60, x, (k + 1) / 60, np.zeros(1))
     assert si.n_evals <= 120 * 13 * 1.5
+
+
+# -- a stiff plant faults instead of stalling the run ---------------------------------------
+
+
+def _integrators(p, **kw):
+    out = [SampleIntegrator(p.rhs(), **kw)]
+    native = NativeIntegrator.for_plant(p, **kw)
+    if native is not None:  # the compiled core, where it is built
+        out.append(native)
+    return out
+
+
+@pytest.mark.parametrize("kind", [0, 1])
+def test_a_stiff_plant_exceeds_the_step_budget(kind):
+    # xddot = -1e9 xdot - sin x: an explicit step must stay below ~3e-9 s, so one 5 ms sample
+    # needs over a million steps; the budget stops it after max_steps attempts
+    p = load("pendulum", damping=1e9)
+    integs = _integrators(p, max_steps=200)
+    if kind >= len(integs):
+        pytest.skip("the compiled core is not built")
+    integ = integs[kind]
+    with pytest.raises(StepBudgetExceeded, match="more than 200 steps in one sample interval") as e:
+        integ.advance(0.0, np.array([0.5, 0.0]), 0.005, np.zeros(1))
+    assert e.value.max_steps == 200 and 0.0 <= e.value.t < 0.005
+    assert isinstance(e.value, PlantFault)
+    # the same plant at a mild damping takes a handful of steps under the same budget
+    for mild in _integrators(load("pendulum", damping=0.3), max_steps=200):
+        mild.advance(0.0, np.array([0.5, 0.0]), 0.005, np.zeros(1))
+
+
+def test_the_default_budget_is_far_above_what_the_catalogue_needs():
+    # scripts/*.chor take 1 to 5 steps per sample (measured); the budget is 1000 times more
+    assert MAX_STEPS_PER_SAMPLE >= 1000 * 5
+    with pytest.raises(ValueError, match="max_steps"):
+        SampleIntegrator(load("pendulum").rhs(), max_steps=0)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_the_backend_names_the_stiffness_when_the_budget_runs_out(native):
+    p = load("pendulum", damping=1e9)
+    try:
+        sim = SimBackend(p, 200, native=native, max_steps=300)
+    except ValueError:
+        pytest.skip("the compiled core is not built")
+    sim.start(np.array([0.5, 0.0]))
+    with pytest.raises(PlantFault, match=r"pendulum\(damping = 1e\+09\) is too stiff to simulate") as e:
+        sim.step(np.zeros(1))
+    msg = str(e.value)
+    assert "more than 300 integration steps" in msg and "|lambda| = 1e+09 1/s" in msg and "5 ms" in msg
+    assert sim.t == 0.0 and sim.x.tolist() == [0.5, 0.0]  # a fault leaves the plant where it was

@@ -30,6 +30,7 @@ from dmdl.plants.integrate import (
     STATUS_ERROR_NOT_FINITE,
     STATUS_OK,
     STATUS_STATE_NOT_FINITE,
+    STATUS_STEP_BUDGET,
     STATUS_STEP_UNDERFLOW,
     NativeIntegrator,
     NativeModel,
@@ -66,9 +67,10 @@ def test_model_ids_and_status_codes_match_the_extension():
     assert sorted(by_id) == sorted(int(m) for m in NativeModel)
     for m in NativeModel:
         assert by_id[int(m)] == m.name.lower()
-    assert (STATUS_OK, STATUS_ERROR_NOT_FINITE, STATUS_STEP_UNDERFLOW, STATUS_STATE_NOT_FINITE, STATUS_DIVERGED) == (
+    assert (STATUS_OK, STATUS_ERROR_NOT_FINITE, STATUS_STEP_UNDERFLOW, STATUS_STATE_NOT_FINITE, STATUS_DIVERGED,
+            STATUS_STEP_BUDGET) == (
         _native.STATUS_OK, _native.STATUS_ERROR_NOT_FINITE, _native.STATUS_STEP_UNDERFLOW,
-        _native.STATUS_STATE_NOT_FINITE, _native.STATUS_DIVERGED)
+        _native.STATUS_STATE_NOT_FINITE, _native.STATUS_DIVERGED, _native.STATUS_STEP_BUDGET)
 
 
 @pytest.mark.parametrize("name", PLANTS)

@@ -270,6 +270,7 @@ enum {
     STATUS_STEP_UNDERFLOW = 2,   /* the step size fell below 1e-12 max(1, |t|) */
     STATUS_STATE_NOT_FINITE = 3, /* sample(): the state at t1 is not finite */
     STATUS_DIVERGED = 4,         /* sample(): max |x_i| at t1 exceeds the divergence bound */
+    STATUS_STEP_BUDGET = 5,      /* more than max_steps step attempts in one interval (stiff) */
 };
 
 /* how many step attempts between two checks for a pending KeyboardInterrupt */
@@ -286,6 +287,7 @@ typedef struct {
     int n, m, n_params;
     double params[MAX_PARAMS];
     double rtol, atol, max_step;
+    long long max_steps; /* step attempts allowed in one interval: a stiff plant faults, not stalls */
     double divergence; /* sample(): a state with max |x_i| beyond this is a fault */
     double h;          /* the step size carried across intervals (valid when has_h) */
     int has_h;
@@ -547,9 +549,13 @@ integrate(Integrator *self, double t0, double t1, const double *y0, const double
                 return STATUS_STEP_UNDERFLOW;
             }
         }
+        if (++attempts > self->max_steps) {
+            self->fault_t = t;
+            return STATUS_STEP_BUDGET;
+        }
         /* a step size that never grows (h set to 0 by hand) would spin forever: stay
          * interruptible, as the Python loop is */
-        if (++attempts % SIGNAL_CHECK_EVERY == 0 && PyErr_CheckSignals() < 0) return -1;
+        if (attempts % SIGNAL_CHECK_EVERY == 0 && PyErr_CheckSignals() < 0) return -1;
     }
     self->h = h_abs;
     memcpy(out, y, (size_t)n * sizeof(double));
@@ -593,13 +599,19 @@ set_u_max(Integrator *self, PyObject *value)
 static PyObject *
 Integrator_new(PyTypeObject *type, PyObject *args, PyObject *kwds)
 {
-    static char *kwlist[] = {"model_id", "params", "n", "m", "rtol", "atol", "max_step", "u_max", "divergence", NULL};
+    static char *kwlist[] = {"model_id", "params", "n", "m", "rtol", "atol", "max_step", "u_max", "divergence",
+                             "max_steps", NULL};
     int model, n, m;
     PyObject *params, *u_max = Py_None;
     double rtol = 1e-9, atol = 1e-11, max_step = INFINITY, divergence = INFINITY;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iOii|dddOd:Integrator", kwlist, &model, &params, &n, &m, &rtol,
-                                     &atol, &max_step, &u_max, &divergence))
+    long long max_steps = 5000;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iOii|dddOdL:Integrator", kwlist, &model, &params, &n, &m, &rtol,
+                                     &atol, &max_step, &u_max, &divergence, &max_steps))
         return NULL;
+    if (max_steps < 1) {
+        PyErr_Format(PyExc_ValueError, "max_steps: expected a positive number of steps, got %lld", max_steps);
+        return NULL;
+    }
     double pv[MAX_PARAMS];
     if (read_params(model, params, pv) < 0) return NULL;
     const ModelSpec *spec = &MODELS[model];
@@ -619,6 +631,7 @@ Integrator_new(PyTypeObject *type, PyObject *args, PyObject *kwds)
     self->rtol = rtol;
     self->atol = atol;
     self->max_step = max_step;
+    self->max_steps = max_steps;
     self->divergence = divergence;
     self->has_h = 0;
     self->h = 0.0;
@@ -891,6 +904,8 @@ static PyMemberDef Integrator_members[] = {
     {"rtol", T_DOUBLE, offsetof(Integrator, rtol), 0, "relative tolerance"},
     {"atol", T_DOUBLE, offsetof(Integrator, atol), 0, "absolute tolerance"},
     {"max_step", T_DOUBLE, offsetof(Integrator, max_step), 0, "largest internal step (s)"},
+    {"max_steps", T_LONGLONG, offsetof(Integrator, max_steps), 0,
+     "step attempts allowed in one interval (then STATUS_STEP_BUDGET)"},
     {"divergence", T_DOUBLE, offsetof(Integrator, divergence), 0,
      "sample(): max |x_i| beyond this is STATUS_DIVERGED"},
     {NULL},
@@ -904,7 +919,8 @@ static PyMethodDef Integrator_methods[] = {
 };
 
 PyDoc_STRVAR(Integrator_doc,
-"Integrator(model_id, params, n, m, rtol=1e-9, atol=1e-11, max_step=inf, u_max=None, divergence=inf)\n\n"
+"Integrator(model_id, params, n, m, rtol=1e-9, atol=1e-11, max_step=inf, u_max=None, divergence=inf,\n"
+"           max_steps=5000)\n\n"
 "DOP853 over sample intervals with the input held, for one native plant model: the compiled\n"
 "twin of dmdl.plants.integrate.SampleIntegrator.");
 
@@ -1010,7 +1026,8 @@ PyInit__native(void)
         || PyModule_AddIntConstant(mod, "STATUS_ERROR_NOT_FINITE", STATUS_ERROR_NOT_FINITE) < 0
         || PyModule_AddIntConstant(mod, "STATUS_STEP_UNDERFLOW", STATUS_STEP_UNDERFLOW) < 0
         || PyModule_AddIntConstant(mod, "STATUS_STATE_NOT_FINITE", STATUS_STATE_NOT_FINITE) < 0
-        || PyModule_AddIntConstant(mod, "STATUS_DIVERGED", STATUS_DIVERGED) < 0)
+        || PyModule_AddIntConstant(mod, "STATUS_DIVERGED", STATUS_DIVERGED) < 0
+        || PyModule_AddIntConstant(mod, "STATUS_STEP_BUDGET", STATUS_STEP_BUDGET) < 0)
         goto fail;
     return mod;
 fail:

@@ -16,6 +16,7 @@ STATUS_ERROR_NOT_FINITE: int
 STATUS_STEP_UNDERFLOW: int
 STATUS_STATE_NOT_FINITE: int
 STATUS_DIVERGED: int
+STATUS_STEP_BUDGET: int
 
 @final
 class Integrator:
@@ -24,6 +25,7 @@ class Integrator:
     rtol: float
     atol: float
     max_step: float
+    max_steps: int
     divergence: float
     #: the step size carried into the next interval (None before the first call)
     h: float | None
@@ -31,7 +33,7 @@ class Integrator:
 
     def __new__(cls, model_id: int, params: Sequence[float], n: int, m: int, rtol: float = 1e-9,
                 atol: float = 1e-11, max_step: float = ..., u_max: Sequence[float] | None = None,
-                divergence: float = ...) -> Integrator: ...
+                divergence: float = ..., max_steps: int = 5000) -> Integrator: ...
     @property
     def model_id(self) -> int: ...
     @property

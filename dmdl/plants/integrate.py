@@ -30,6 +30,9 @@ __all__ = [
     "STATUS_OK",
     "STATUS_STATE_NOT_FINITE",
     "STATUS_STEP_UNDERFLOW",
+    "STATUS_STEP_BUDGET",
+    "MAX_STEPS_PER_SAMPLE",
+    "StepBudgetExceeded",
     "native_available",
     "native_model",
 ]
@@ -89,6 +92,26 @@ STATUS_ERROR_NOT_FINITE = 1  # the local error estimate is not finite
 STATUS_STEP_UNDERFLOW = 2  # the step size underflowed
 STATUS_STATE_NOT_FINITE = 3  # sample(): the state at the sample is not finite
 STATUS_DIVERGED = 4  # sample(): max |x_i| at the sample exceeds the divergence bound
+STATUS_STEP_BUDGET = 5  # more than max_steps step attempts in one interval (a stiff plant)
+
+MAX_STEPS_PER_SAMPLE = 5000
+"""Step attempts one sample interval may take before the run faults (see StepBudgetExceeded).
+
+The catalogue's scripts take 1 to 5 steps per sample; a plant that needs thousands is stiff for
+an explicit integrator (its fastest mode is far faster than the sample rate) and would run far
+slower than real time: a fault that says so beats a run that stalls.  At this budget one
+sample costs at most ~30 ms on the compiled path and ~1 s on the Python one."""
+
+
+class StepBudgetExceeded(PlantFault):
+    """The integrator took more than its step budget in one sample interval (a stiff plant)."""
+
+    def __init__(self, t: float, max_steps: int) -> None:
+        super().__init__(
+            f"integration needed more than {max_steps} steps in one sample interval at t = {t:.6g} s: "
+            "the plant is too stiff for an explicit integrator"
+        )
+        self.t, self.max_steps = t, max_steps
 
 
 def _error_not_finite(t: float) -> PlantFault:
@@ -144,6 +167,8 @@ class SampleIntegrator:
     rhs : callable ``(x (n,), u (m,)) -> (n,)``
     rtol, atol : local error tolerances of the embedded pair
     max_step : largest internal step (s)
+    max_steps : step attempts allowed in one interval (:data:`MAX_STEPS_PER_SAMPLE`); more is
+        a :class:`StepBudgetExceeded` fault
     """
 
     def __init__(
@@ -153,9 +178,13 @@ class SampleIntegrator:
         rtol: float = 1e-9,
         atol: float = 1e-11,
         max_step: float = np.inf,
+        max_steps: int = MAX_STEPS_PER_SAMPLE,
     ) -> None:
         self.rhs = rhs
         self.rtol, self.atol, self.max_step = rtol, atol, max_step
+        if not max_steps >= 1:
+            raise ValueError(f"max_steps: expected a positive number of steps, got {max_steps!r}")
+        self.max_steps = int(max_steps)
         self.h: float | None = None
         self.steps: list[StepRecord] = []  # the accepted steps of the last interval
         self.n_evals = 0
@@ -198,7 +227,11 @@ class SampleIntegrator:
         h_abs = min(self.h, h_cap)
         self.steps = []
         rtol, atol = self.rtol, self.atol
+        attempts, budget = 0, self.max_steps
         while t < t1:
+            attempts += 1
+            if attempts > budget:
+                raise StepBudgetExceeded(t, budget)
             last = t + h_abs >= t1 - 1e-14 * max(1.0, abs(t1))
             h = (t1 - t) if last else h_abs
             # one Dormand-Prince 8(5,3) step
@@ -333,7 +366,7 @@ class NativeIntegrator:
     ----------
     model_id, params : the C model and its parameter vector (see :class:`NativeModel`)
     n, m : numbers of states and inputs
-    rtol, atol, max_step : as for :class:`SampleIntegrator`
+    rtol, atol, max_step, max_steps : as for :class:`SampleIntegrator`
     u_max : input bounds applied by :attr:`sample` (None: none)
     divergence : :attr:`sample` reports ``STATUS_DIVERGED`` beyond this ``max |x_i|``
     """
@@ -350,11 +383,13 @@ class NativeIntegrator:
         max_step: float = np.inf,
         u_max: ArrayLike | None = None,
         divergence: float = np.inf,
+        max_steps: int = MAX_STEPS_PER_SAMPLE,
     ) -> None:
         if _native is None:
             raise RuntimeError("the compiled integrator dmdl.plants._native is not built")
         bounds = None if u_max is None else _bounds(u_max, m)
-        self._c = _native.Integrator(int(model_id), tuple(params), n, m, rtol, atol, max_step, bounds, divergence)
+        self._c = _native.Integrator(int(model_id), tuple(params), n, m, rtol, atol, max_step, bounds, divergence,
+                                     int(max_steps))
         self.model_id, self.params = int(model_id), self._c.params
         self.n, self.m = n, m
         #: ``sample(t0, t1, y, u, out) -> status``: one whole sample in one C call
@@ -380,6 +415,7 @@ class NativeIntegrator:
     rtol = _CField[float]("rtol", "Relative tolerance of the embedded pair.")
     atol = _CField[float]("atol", "Absolute tolerance of the embedded pair.")
     max_step = _CField[float]("max_step", "Largest internal step (s).")
+    max_steps = _CField[int]("max_steps", "Step attempts allowed in one interval (then STATUS_STEP_BUDGET).")
     divergence = _CField[float]("divergence", "sample() reports STATUS_DIVERGED beyond this max |x_i|.")
 
     @property
@@ -419,6 +455,8 @@ class NativeIntegrator:
             return _error_not_finite(self._c.fault_t)
         if status == STATUS_STEP_UNDERFLOW:
             return _step_underflow(self._c.fault_t)
+        if status == STATUS_STEP_BUDGET:
+            return StepBudgetExceeded(self._c.fault_t, self._c.max_steps)
         raise ValueError(f"not an integration fault status: {status!r}")
 
     @property

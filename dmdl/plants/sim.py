@@ -26,10 +26,12 @@ from numpy.typing import ArrayLike, NDArray
 from dmdl.errors import PlantFault
 from dmdl.plants.base import Plant
 from dmdl.plants.integrate import (
+    MAX_STEPS_PER_SAMPLE,
     STATUS_DIVERGED,
     STATUS_STATE_NOT_FINITE,
     NativeIntegrator,
     SampleIntegrator,
+    StepBudgetExceeded,
     native_available,
 )
 
@@ -72,6 +74,8 @@ class SimBackend(Backend):
         any region where it means anything)
     noise : standard deviation of additive measurement noise on every state (0 = exact)
     seed : seed of the noise generator
+    max_steps : integration steps one sample may take (:data:`~dmdl.plants.integrate.MAX_STEPS_PER_SAMPLE`);
+        a plant that needs more is too stiff for the sample rate, and the step faults saying so
     native : None (default) integrates with the compiled core when it is built and the plant
         has a C model, unless the environment sets ``DMDL_NATIVE=0``; False always uses the
         Python integrator; True requires the compiled one (ValueError if unavailable)
@@ -95,6 +99,7 @@ class SimBackend(Backend):
         noise: float = 0.0,
         seed: int | None = None,
         native: bool | None = None,
+        max_steps: int = MAX_STEPS_PER_SAMPLE,
     ) -> None:
         self.plant = plant
         self.rate_hz = float(rate_hz)
@@ -107,7 +112,8 @@ class SimBackend(Backend):
             native = os.environ.get("DMDL_NATIVE", "1").strip() != "0"
         fast = None
         if native:
-            fast = NativeIntegrator.for_plant(plant, rtol=rtol, atol=atol, u_max=self._u_max, divergence=divergence)
+            fast = NativeIntegrator.for_plant(plant, rtol=rtol, atol=atol, u_max=self._u_max, divergence=divergence,
+                                              max_steps=max_steps)
             if fast is None and required:
                 why = ("the compiled integrator dmdl.plants._native is not built" if not native_available()
                        else f"the plant {plant.name or type(plant).__name__} has no C model")
@@ -116,7 +122,8 @@ class SimBackend(Backend):
             self.integrator, self.integrator_kind = fast, "native"
             self._sample = fast.sample
         else:
-            self.integrator, self.integrator_kind = SampleIntegrator(plant.rhs(), rtol=rtol, atol=atol), "python"
+            self.integrator = SampleIntegrator(plant.rhs(), rtol=rtol, atol=atol, max_steps=max_steps)
+            self.integrator_kind = "python"
         self._n = plant.n_states
         self.noise = noise
         self.rng = np.random.default_rng(seed)
@@ -173,12 +180,18 @@ class SimBackend(Backend):
                 u = np.asarray(u, dtype=float).reshape(self.plant.n_inputs)
                 status = sample(self.t, t1, np.ascontiguousarray(self.x, dtype=float), u, x1)
             if status:
-                raise self._fault(status, t1)
+                fault = self._fault(status, t1)
+                if isinstance(fault, StepBudgetExceeded):
+                    fault = self._too_stiff(fault, np.asarray(self.integrator.last_u))  # type: ignore[union-attr]
+                raise fault
             self.t, self.x = t1, x1
             return t1, self._measure()
         u = np.clip(np.asarray(u, dtype=float).reshape(self.plant.n_inputs), -self.u_max, self.u_max)
         t1 = self.t + self.dt
-        x1 = self.integrator.advance(self.t, self.x, t1, u, keep=True)
+        try:
+            x1 = self.integrator.advance(self.t, self.x, t1, u, keep=True)
+        except StepBudgetExceeded as e:
+            raise self._too_stiff(e, u) from None
         if not np.all(np.isfinite(x1)):
             raise _not_finite(t1)
         if np.max(np.abs(x1)) > self.divergence:
@@ -186,6 +199,24 @@ class SimBackend(Backend):
         self._u_last = u
         self.t, self.x = t1, x1
         return self.t, self._measure()
+
+    def _too_stiff(self, e: StepBudgetExceeded, u: NDArray) -> PlantFault:
+        """The step-budget fault, with the stiffness that caused it: the fastest mode of the
+        linearisation at the state where the sample began."""
+        name = self.plant.name or type(self.plant).__name__
+        try:
+            A, _ = self.plant.linearize(self.x, u)
+            fastest = float(np.max(np.abs(np.linalg.eigvals(A))))
+        except Exception:  # noqa: BLE001 - the message is the fault; a failed estimate must not mask it
+            fastest = float("nan")
+        params = ", ".join(f"{k} = {v:g}" for k, v in getattr(self.plant, "params", {}).items())
+        stiff = (f"its fastest mode at that state is |lambda| = {fastest:.3g} 1/s against a sample period of "
+                 f"{self.dt * 1e3:g} ms" if np.isfinite(fastest) else "its modes could not be evaluated")
+        return PlantFault(
+            f"the simulated plant {name}{f'({params})' if params else ''} is too stiff to simulate: more than "
+            f"{e.max_steps} integration steps in the sample starting at t = {self.t:.4f} s ({stiff}); "
+            "check the plant's parameters (a very large damping or stiffness?)"
+        )
 
     def _fault(self, status: int, t1: float) -> PlantFault:
         if status == STATUS_STATE_NOT_FINITE:
