@@ -18,6 +18,7 @@ __all__ = [
     "LinkError",
     "did_you_mean",
     "positive",
+    "plural",
 ]
 
 import difflib
@@ -80,6 +81,12 @@ def did_you_mean(name: str, candidates: Iterable[str]) -> str | None:
     """The closest candidate to ``name`` by edit similarity, or None if none is close."""
     matches = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
     return matches[0] if matches else None
+
+
+def plural(n: int, noun: str, nouns: str | None = None) -> str:
+    """``n`` and the noun, singular for exactly one: ``plural(1, "atom use")`` is "1 atom use",
+    ``plural(3, "entry", "entries")`` is "3 entries" (the plural defaults to ``noun + "s"``)."""
+    return f"{n} {noun if n == 1 else (nouns if nouns is not None else noun + 's')}"
 
 
 def positive(name: str, value: object) -> float:

@@ -4,7 +4,8 @@
   ``# expect: <code> at <line>:<col>: <message substring>`` (optionally followed by
   ``# expect-hint: <hint substring>``); the place was counted by hand from the source text, the
   physics ones re-derived by hand (the counter at x = 1/4 needs u = sin(pi/2) = 1; the thesis's
-  up-up FLA gain leaves a pair near +0.47 +/- 4.0i on the model, SPEC section 10);
+  up-up FLA gain of Section 5.5 leaves a pair near +0.47 +/- 4.0i on the model's (3.14), a
+  value re-derived independently);
 * every valid script of ``scripts/`` checks, with each atom use's source and target point
   agreeing with its declaration and the stationary-point rule (thesis Section 2.2, Fig. 2.3);
 * unreadable inputs are usage errors (exit 2), odd bytes are located diagnostics, never a
@@ -45,8 +46,10 @@ INVALID = sorted((SCRIPTS / "invalid").glob("*.chor"))
 VALID = sorted(SCRIPTS.glob("*.chor"))
 ALL_SUBPROCESS = os.environ.get("DMDL_TEST_ALL_SUBPROCESS") == "1"
 
-#: the keys of every error object of ``dmdl check --json``: exactly these (the CLI's contract)
-JSON_KEYS = {"file", "line", "column", "end_line", "end_column", "code", "message", "hint"}
+#: the keys of every error object of ``dmdl check --json``: exactly these (the CLI's contract,
+#: docs/language.md "Diagnostics"); each ``related`` note has RELATED_KEYS
+JSON_KEYS = {"file", "line", "column", "end_line", "end_column", "code", "message", "hint", "severity", "related"}
+RELATED_KEYS = {"file", "line", "column", "end_line", "end_column", "message"}
 
 #: invalid scripts whose text form runs as a subprocess: each stage (syntax, bytes, plant, units,
 #: points, designs, triggers, the string) and each rendering (hint, notes, Unicode)
@@ -140,6 +143,11 @@ def assert_error_objects(errors: list[dict], file: str) -> None:
         assert isinstance(e["code"], str) and re.fullmatch(r"[a-z0-9]+(-[a-z0-9]+)*", e["code"])
         assert isinstance(e["message"], str) and e["message"]
         assert e["hint"] is None or (isinstance(e["hint"], str) and e["hint"])
+        assert e["severity"] in ("error", "warning")
+        assert isinstance(e["related"], list)
+        for r in e["related"]:
+            assert set(r) == RELATED_KEYS and isinstance(r["message"], str) and r["message"], r
+            assert isinstance(r["line"], int) and r["line"] >= 1 and isinstance(r["column"], int) and r["column"] >= 1
         for k in ("line", "column", "end_line", "end_column"):
             assert isinstance(e[k], int) and e[k] >= 1, (k, e)
         assert (e["end_line"], e["end_column"]) >= (e["line"], e["column"])
@@ -237,7 +245,8 @@ def test_invalid_script_json(path: Path, cli_runs: dict, capsys: pytest.CaptureF
 
 def test_not_stabilisable_pole_is_the_models(capsys: pytest.CaptureFixture[str]) -> None:
     """The pole the message names is an eigenvalue of A - B k on the model's own linearisation at
-    up-up (computed here with numpy), near SPEC section 10's +0.47 +/- 4.0i."""
+    up-up (computed here with numpy), near +0.47 +/- 4.0i (re-derived independently from (3.14)
+    and the printed gain of thesis Section 5.5)."""
     from dmdl.plants import load
 
     _, doc = json_in_process(SCRIPTS / "invalid" / "not_stabilisable.chor", capsys)
@@ -251,7 +260,7 @@ def test_not_stabilisable_pole_is_the_models(capsys: pytest.CaptureFixture[str])
     eig = np.linalg.eigvals(A - B @ k)
     worst = max(eig, key=lambda z: (z.real, z.imag))
     assert abs(reported - complex(worst.real, abs(worst.imag))) < 5e-3 * abs(worst)  # 3 digits printed
-    assert 0.3 < worst.real < 0.7 and abs(abs(worst.imag) - 4.0) < 0.2  # SPEC: "about +0.47 +/- 4.0i"
+    assert 0.3 < worst.real < 0.7 and abs(abs(worst.imag) - 4.0) < 0.2  # re-derived: about +0.47 +/- 4.0i
 
 
 # -- valid scripts --------------------------------------------------------------------------------
@@ -546,7 +555,7 @@ def test_automaton_dot(tmp_path: Path) -> None:
     proc = run_cli("scripts/swingup.chor", "--dot", out)
     assert proc.returncode == 0, proc.stderr
     text = out.read_text(encoding="utf-8")
-    assert text.startswith("digraph")
+    assert text.startswith("// written by dmdl check --dot\ndigraph")  # dmdl's mark: see docs/safety.md
     assert "pump.pump" in text and text.rstrip().endswith("}")
 
 

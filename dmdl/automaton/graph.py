@@ -11,6 +11,7 @@ __all__ = ["Mode", "Edge", "ModeGraph", "build_graph"]
 from dataclasses import dataclass, field
 
 from dmdl.automaton.plan import Plan
+from dmdl.errors import plural
 
 
 @dataclass
@@ -35,7 +36,7 @@ class ModeGraph:
     edges: list[Edge] = field(default_factory=list)
 
     def to_text(self) -> str:
-        lines = [f"{len(self.modes)} modes, {len(self.edges)} transitions"]
+        lines = [f"{plural(len(self.modes), 'mode')}, {plural(len(self.edges), 'transition')}"]
         for m in self.modes:
             inv = f"   invariant: {m.invariant}" if m.invariant else ""
             lines.append(f"  mode {m.name:<28} {m.kind:<7} {m.controller}{inv}")
@@ -46,12 +47,14 @@ class ModeGraph:
 
     def to_dot(self, title: str = "dmdl") -> str:
         def q(s: str) -> str:
-            return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+            # a DOT quoted string: backslashes and quotes escaped, and each line break written as
+            # the two characters backslash-n, the escape Graphviz renders as a new (centred) line
+            return '"' + s.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
 
         out = [f"digraph {q(title)} {{", "  rankdir=LR;", '  node [shape=box, style="rounded"];',
                '  start [shape=point]; end [shape=doublecircle, label="end"];']
         for m in self.modes:
-            label = f"{m.name}\\n{m.kind}: {m.controller}"
+            label = f"{m.name}\n{m.kind}: {m.controller}"
             out.append(f"  {q(m.name)} [label={q(label)}];")
         for e in self.edges:
             out.append(f"  {q(e.src)} -> {q(e.dst)} [label={q(e.guard)}];")
@@ -92,7 +95,7 @@ def build_graph(plan: Plan, *, max_uses: int = 500) -> ModeGraph:
             edges.append(Edge(s, e.dst, e.guard))
     g.edges = edges
     if len(plan.atoms) > max_uses:
-        g.modes.append(Mode(f"... {len(plan.atoms) - max_uses} more atom uses", "", "", ""))
+        g.modes.append(Mode(f"... {plural(len(plan.atoms) - max_uses, 'more atom use')}", "", "", ""))
     return g
 
 

@@ -41,6 +41,8 @@ class LiveObserver(Observer):
         self._last = 0.0
         self._events: list[str] = []
         self.link = link
+        # the latest sample and transition seen, throttled or not: the final frame is drawn from them
+        self._frame: tuple[float, int, str, str, NDArray, NDArray] | None = None
         self.live = Live(console=self.console, refresh_per_second=refresh_hz, transient=False)
         self.live.start()
 
@@ -74,6 +76,7 @@ class LiveObserver(Observer):
         return tab
 
     def on_sample(self, t: float, j: int, mode: str, atom: str, x: NDArray, u: NDArray) -> None:
+        self._frame = (t, j, mode, atom, x, u)
         now = time.monotonic()
         if now - self._last >= self.period:
             self._last = now
@@ -81,9 +84,28 @@ class LiveObserver(Observer):
 
     def on_transition(self, record: dict[str, Any]) -> None:
         self._events.append(f"t = {record['t']:.3f} s: {record['from']} -> {record['to']} [{record['guard']}]")
+        if self._frame is not None:
+            t, _, _, atom, x, u = self._frame
+            self._frame = (t, int(record["j"]), str(record["to"]), atom, x, u)
 
-    def close(self) -> None:
-        self.live.stop()
+    def final_frame(self, result: Any) -> Any:
+        """The display at the end of the run: its time, the last transition's count and mode,
+        the final state (a throttled display would otherwise keep the last frame it drew)."""
+        t, j, mode, atom, x, u = self._frame or (0.0, 0, "-", "-", np.zeros(len(self.state_names)),
+                                                 np.zeros(len(self.u_max)))
+        if result is not None:
+            t = float(result.duration_s)
+            j = len(result.transitions)
+            x = np.array([result.final_state.get(n, v) for n, v in zip(self.state_names, x)], dtype=float)
+        return self._render(t, j, mode, atom, x, u)
+
+    def close(self, result: Any = None) -> None:
+        """Stop the display, first drawing the run's end (``result``: its RunResult, if it ended)."""
+        try:
+            if result is not None or self._frame is not None:
+                self.live.update(self.final_frame(result), refresh=True)
+        finally:
+            self.live.stop()
 
 
 def make_observer(stream: TextIO | None, state_names: list[str], total: float | None,

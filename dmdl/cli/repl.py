@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from dmdl.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK, EXIT_USAGE
+from dmdl.errors import plural
 
 HELP = """\
 A live session with a plant: the script's declarations (plant, points, atoms) are loaded, its
@@ -130,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
         msg = session.close()
         faults = len(session.faults)
         if faults:
-            msg += f"; {faults} fault(s) during the session (the plant was made safe each time)"
+            msg += f"; {plural(faults, 'fault')} during the session (the plant was made safe each time)"
         print(msg, file=info, flush=True)
     if status == EXIT_OK and session.faults:
         status = EXIT_FAULT

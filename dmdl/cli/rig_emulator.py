@@ -41,13 +41,15 @@ SIGTERM and then exits with status 0.
 """
 
 EPILOG = """\
-worked example (two terminals):
-  $ dmdl rig-emulator --plant rotary_pendulum --pty
+examples (the emulator in one terminal, the host in another):
+  $ dmdl rig-emulator --plant rotary_pendulum --pty --rate 60
   /dev/pts/7                              <- the device path, first line of stdout
   $ dmdl run scripts/swingup.chor --device /dev/pts/7
 
+  --rate is the script's rate (swingup.chor: 60 Hz); without it the emulator samples at 50 Hz
+
   over TCP instead of a pseudo-terminal:
-  $ dmdl rig-emulator --tcp 5555
+  $ dmdl rig-emulator --tcp 5555 --rate 60
   socket://127.0.0.1:5555
   $ dmdl run scripts/swingup.chor --device socket://127.0.0.1:5555
 

@@ -23,7 +23,7 @@ from dmdl.control.base import Controller
 from dmdl.control.hold import HoldController
 from dmdl.control.lqr import lqr, thesis_gain, thesis_riccati
 from dmdl.control.roa import Region, region_of_attraction
-from dmdl.errors import ControlDesignError, ParameterError, UnknownNameError
+from dmdl.errors import ControlDesignError, ParameterError, UnknownNameError, plural
 from dmdl.plants.base import Plant
 
 
@@ -169,7 +169,9 @@ def _build_fla(req: DesignRequest) -> Design:
         k = _given_gain(req, k)
     k = np.atleast_2d(k)
     # The approximation designs the gain; the model's own linearisation decides whether the
-    # hold holds.  SPEC section 10: the printed up-up k is stable on A* but not on A.
+    # hold holds.  Re-derived from the printed A*, b and k of thesis Section 5.5 (eq. 5.47):
+    # the printed up-up k is stable on A* but not on A (3.14); see docs/control.md,
+    # "Feedback linear approximation (Section 5.3)".
     if np.max(np.linalg.eigvals(A - B @ k).real) >= 0:
         worst = max(np.linalg.eigvals(A - B @ k), key=lambda z: z.real)
         raise ControlDesignError(
@@ -201,7 +203,7 @@ def _build_affine(req: DesignRequest) -> Design:
     if u.size == 1 and m > 1:
         u = np.full(m, float(u[0]))
     if u.shape != (m,):
-        raise ParameterError(f"u: expected {m} input values, got {u.size}")
+        raise ParameterError(f"u: expected {plural(m, 'input value')}, got {u.size}")
     K = req.params.get("K")
     K = np.zeros((m, n)) if K is None else np.atleast_2d(np.asarray(K, dtype=float))
     if K.shape != (m, n):
