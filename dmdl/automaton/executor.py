@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import brentq
 
-from dmdl.automaton.guards import Guard, GuardContext
+from dmdl.automaton.guards import Guard, GuardContext, GuardError
 from dmdl.automaton.plan import AtomPlan, Plan
 from dmdl.errors import DmdlError, PlantFault
 from dmdl.io.log import RunLog
@@ -446,6 +446,10 @@ class Executor:
         t, x, act = self.t, self.x, self.act
         if isinstance(exc, _Fault):
             fault = self._fault_record(exc.kind, exc.message, t, act, exc.info.get("state", x), exc.info.get("guard"))
+        elif isinstance(exc, GuardError):
+            where = f"a trigger of atom '{act.plan.name}'" if act is not None else "a trigger"
+            fault = self._fault_record("trigger", f"{where} cannot be evaluated at t = {t:.4f} s: {exc}",
+                                       t, act, x, None)
         elif isinstance(exc, PlantFault):
             fault = self._fault_record("plant", str(exc), t, act, x, None)
         elif isinstance(exc, KeyboardInterrupt):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 __all__ = [
     "GuardContext",
+    "GuardError",
     "Guard",
     "Level",
     "Crossing",
@@ -28,6 +29,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from numpy.typing import NDArray
+
+from dmdl.errors import DmdlError
+
+
+class GuardError(DmdlError, ArithmeticError):
+    """A guard whose value is undefined at a sample (a trigger such as ``theta1 ^ 0.5`` with
+    ``theta1 < 0``): the run cannot tell whether it fires, so it faults (kind ``trigger``)."""
 
 
 @dataclass

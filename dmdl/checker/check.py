@@ -16,7 +16,7 @@ In order, each reporting every error it finds (not only the first), located in t
    2 pi; turn atoms add to the winding number, which is tracked); a repeat body ends where it
    begins; the first atom starts at the plant's start point.
 
-The rule is what makes DMDL context sensitive (thesis Section 2.2, Fig. 2.3, SPEC section 1).
+The rule is what makes DMDL context sensitive (thesis Section 2.2, Def. 2.2.1/2.2.2, Fig. 2.3).
 """
 
 from __future__ import annotations
@@ -35,9 +35,9 @@ from numpy.typing import NDArray
 
 from dmdl.automaton import guards as G
 from dmdl.automaton.plan import AtomPlan, Plan
-from dmdl.checker.runtime import CompileError, RuntimeNames, compile_expr
+from dmdl.checker.runtime import CompileError, RuntimeNames, compile_expr, defined
 from dmdl.control import library
-from dmdl.errors import DmdlError, did_you_mean
+from dmdl.errors import DmdlError, did_you_mean, plural
 from dmdl.parser import ast
 from dmdl.parser.diagnostics import Diagnostic, ScriptErrors
 from dmdl.parser.expr import Value, evaluate
@@ -46,6 +46,14 @@ from dmdl.plants.base import Plant, wrap_angle
 
 DEFAULT_RATE_HZ = 60.0
 MAX_USES = 200_000  # expanded string length: a repeat bomb is an error, not a hang
+MAX_EXPANDED = 1_000_000  # atom uses expanded in all: the run, and each choreography checked alone
+MAX_TURNS = 10_000  # the most turns one turn atom may make (a count of 1e300 is an error)
+MAX_REPORTED = 50  # diagnostics rendered or put in --json; the rest are counted
+MAX_KEPT = 1_000  # diagnostics a check keeps; past that they are only counted (memory, time)
+MAX_DESIGNS = 1_000  # distinct model computations (point stationarity, designs): ~2.5 ms each
+#: what numerics raise on a model or weights far out of range (m2l2 = -1e308, Q of 1e308): each
+#: becomes a located design error, never a crash
+NUMERIC_ERRORS = (np.linalg.LinAlgError, ArithmeticError, ValueError)
 STATIONARY_TOL = 1e-6
 
 
@@ -87,17 +95,38 @@ class CheckResult:
     atoms: list[dict[str, Any]] = field(default_factory=list)
     plant: Plant | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    #: diagnostics found beyond the :data:`MAX_KEPT` kept in ``diagnostics`` (only counted)
+    dropped: int = 0
+
+    @property
+    def not_shown(self) -> int:
+        """How many diagnostics :meth:`render` and :meth:`to_json` leave out (beyond the first
+        :data:`MAX_REPORTED`)."""
+        return max(len(self.diagnostics) - MAX_REPORTED, 0) + self.dropped
+
+    @property
+    def n_errors(self) -> int:
+        """Every error found, shown or not."""
+        return sum(d.severity == "error" for d in self.diagnostics) + self.dropped
 
     def render(self) -> str:
-        return "\n".join(d.render(self.source) for d in self.diagnostics)
+        """The first :data:`MAX_REPORTED` diagnostics, then a line counting the rest."""
+        out = "\n".join(d.render(self.source) for d in self.diagnostics[:MAX_REPORTED])
+        if self.not_shown:
+            out += f"\n... and {plural(self.not_shown, 'more diagnostic')} not shown"
+        return out
 
     def to_json(self) -> dict[str, Any]:
-        return {
+        shown = self.diagnostics[:MAX_REPORTED]
+        out: dict[str, Any] = {
             "ok": self.ok,
-            "errors": [_contract(d) for d in self.diagnostics if d.severity == "error"],
-            "warnings": [_contract(d) for d in self.diagnostics if d.severity == "warning"],
+            "errors": [_contract(d) for d in shown if d.severity == "error"],
+            "warnings": [_contract(d) for d in shown if d.severity == "warning"],
             "atoms": self.atoms,
         }
+        if self.not_shown:
+            out["not_shown"] = self.not_shown
+        return out
 
 
 class _Checker:
@@ -119,11 +148,23 @@ class _Checker:
         # what the last checked string resolved to: its atom uses and the final winding
         self.resolved: list[dict[str, Any]] = []
         self.final_winding: list[int] | None = None
+        self.dropped = 0  # diagnostics past MAX_KEPT: counted, not kept
+        self._bridges: dict[tuple[str, str], str | None] = {}
+        self._same: dict[tuple[str, str], bool] = {}
+        self.expanded = 0  # atom uses appended by every expansion (see MAX_EXPANDED)
+        self._overlong: set[str] = set()  # choreographies longer than MAX_USES on their own
+        self._computed: set[Any] = set()  # the model computations run (see _budget)
+        self._budget_reported = False
+        self._residuals: dict[bytes, tuple[float, NDArray]] = {}
+        self._designs: dict[Any, library.Design | BaseException] = {}
 
     # -- reporting -------------------------------------------------------------------------
 
     def error(self, code: str, message: str, span: ast.Span, hint: str | None = None,
               related: tuple[tuple[ast.Span, str], ...] = ()) -> None:
+        if len(self.diags) >= MAX_KEPT:
+            self.dropped += 1
+            return
         self.diags.append(Diagnostic(code, message, span, hint, related))
 
     def repeated(self, seen: dict[str, ast.Span], name: str, span: ast.Span, code: str, message: str,
@@ -136,10 +177,15 @@ class _Checker:
         return False
 
     def warn(self, code: str, message: str, span: ast.Span, hint: str | None = None) -> None:
+        if len(self.diags) >= MAX_KEPT:
+            self.dropped += 1
+            return
         self.diags.append(Diagnostic(code, message, span, hint, severity="warning"))
 
     def _absorb(self, exc: ScriptErrors) -> None:
-        self.diags.extend(exc.diagnostics)
+        room = max(MAX_KEPT - len(self.diags), 0)
+        self.diags.extend(exc.diagnostics[:room])
+        self.dropped += max(len(exc.diagnostics) - room, 0)
 
     def value(self, e: ast.Expr) -> Value | None:
         try:
@@ -227,11 +273,17 @@ class _Checker:
         except DmdlError as exc:
             self.error("bad-plant", str(exc), decl.span)
             return
+        bad = _model_not_finite(self.plant)
+        if bad is not None:
+            self.error("bad-plant", f"{name}: the model with these parameters is not finite ({bad})", decl.span,
+                       f"are the parameters in range? their defaults: `dmdl plants {name}`")
+            self.plant = None
+            return
         try:
             from dmdl.control.swingup import link_energy
 
             self.energy = link_energy(self.plant)  # type: ignore[assignment]
-        except DmdlError:
+        except (DmdlError, *NUMERIC_ERRORS):
             self.energy = None
 
     # -- 2. points and orbits ---------------------------------------------------------------
@@ -287,7 +339,22 @@ class _Checker:
             if x is None:
                 self.rejected_points.add(name)
                 continue
-            r, u = plant.stationary_residual(x)
+            if not self._budget(("point", x.tobytes()), p.name.span):
+                self.rejected_points.add(name)
+                continue
+            try:
+                r, u = self._stationary(x)
+            except NUMERIC_ERRORS as exc:
+                r, u = math.nan, np.zeros(plant.n_inputs)
+                why = f" ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else 'no detail'})"
+            else:
+                why = ""
+            if not (math.isfinite(r) and np.all(np.isfinite(u))):
+                self.error("not-stationary", f"point {name}: the model cannot be evaluated there{why}: "
+                           "its dynamics are not finite", p.value.span,
+                           "are the point's coordinates and the plant's parameters in range?")
+                self.rejected_points.add(name)
+                continue
             if r > STATIONARY_TOL * (1 + float(np.linalg.norm(x))):
                 near = min(plant.equilibria.items(), key=lambda kv: float(np.linalg.norm(plant.difference(x, kv[1]))),
                            default=None)
@@ -372,8 +439,14 @@ class _Checker:
         elif isinstance(a, ast.TurnAtom):
             p = self._point(a.point)
             n = self.convert(a.count, lambda v: v.as_integer())
+            if n is not None and abs(n) > MAX_TURNS:
+                self.error("out-of-range", f"a turn atom turns at most {MAX_TURNS:,} times either way, got "
+                           f"{float(n):.3g}", a.count.span, "split the turns with `repeat`")
+                n = None
             info = AtomInfo(a, a.name.id, "turn", p, p, turns=n or 0)
-            if n is not None and n == 0:
+            if n is None:
+                info.ok = False
+            elif n == 0:
                 self.error("zero-turns", "a turn atom must turn at least once (or -1 for the other way)", a.count.span)
                 info.ok = False
         elif isinstance(a, ast.CircleAtom):
@@ -466,8 +539,12 @@ class _Checker:
         )
         if tgt is not None and tgt.kind == "orbit" and tgt.orbit is not None:
             req.params.setdefault("orbit", tgt.orbit)
+        key = _design_key(cname, req)
+        if not self._budget(key if key is not None else ("design", id(info)), call.span):
+            info.ok = False
+            return
         try:
-            info.design = library.design(cname, req)
+            info.design = self._designed(cname, req, key)
         except DmdlError as exc:
             msg = str(exc)
             pname = msg.split(":", 1)[0].strip()
@@ -482,12 +559,23 @@ class _Checker:
                            "choose another point or controller, or other weights" if info.kind == "hold" else None)
             info.ok = False
             return
+        except NUMERIC_ERRORS as exc:  # (after DmdlError: a ParameterError is a ValueError too)
+            detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            self.error("design-failed", f"{info.kind} {info.name}: the design on the model failed "
+                       f"numerically ({type(exc).__name__}: {detail})", call.span,
+                       "are the plant's parameters and the controller's weights in range?")
+            info.ok = False
+            return
         region = info.design.region
         if info.kind == "hold" and region is not None and region.empty:
+            if np.any(region.u_eff <= 0.0):
+                why, hint = (f"the point's feed-forward u_eq = {_fmt_bound(region.u_eq)} uses the whole bound",
+                             "the point needs more input than the bound leaves to the feedback")
+            else:
+                why, hint = ("the bound is too small for any state to fit: its square underflows",
+                             "give an input bound in the plant's units, e.g. `input |u| <= 20 rad/s^2`")
             self.error("empty-region", f"hold {info.name}: the region of attraction under |u| <= "
-                       f"{_fmt_bound(plant.u_max)} is empty (the point's feed-forward u_eq = "
-                       f"{_fmt_bound(region.u_eq)} uses the whole bound)", call.span,
-                       "the point needs more input than the bound leaves to the feedback")
+                       f"{_fmt_bound(plant.u_max)} is empty ({why})", call.span, hint)
             info.ok = False
 
     def _triggers(self, info: AtomInfo) -> None:
@@ -521,7 +609,7 @@ class _Checker:
                     fn = lambda c: 1e-9 - abs(lf(c) - rf(c))  # noqa: E731
                 else:
                     fn = lambda c: abs(lf(c) - rf(c)) - 1e-9  # noqa: E731
-                return lambda: G.Level(fn, text)
+                return lambda: G.Level(defined(fn, text), text)
             if isinstance(t, ast.Crosses):
                 n = t.coord.id
                 if n not in plant.state_names:
@@ -605,6 +693,12 @@ class _Checker:
     def same_point(self, a: str, b: str) -> bool:
         if a == b:
             return True
+        key = (a, b)
+        if key not in self._same:  # 200,000 uses compare the same few pairs
+            self._same[key] = self._same_point(a, b)
+        return self._same[key]
+
+    def _same_point(self, a: str, b: str) -> bool:
         pa, pb = self.points.get(a), self.points.get(b)
         if pa is None or pb is None or pa.kind == "orbit" or pb.kind == "orbit":
             return False
@@ -620,6 +714,10 @@ class _Checker:
                 self.error("too-long", f"the expanded string has more than {MAX_USES} atoms", it.span,
                            "lower the repeat counts")
                 return False
+            if self.expanded > MAX_EXPANDED:
+                self.error("too-long", f"the run and the choreographies expand to more than {MAX_EXPANDED:,} "
+                           "atom uses in all", it.span, "lower the repeat counts, or use fewer choreographies")
+                return False
             if isinstance(it, ast.AtomRef) or isinstance(it, ast.ChoreoRef):
                 n = it.name.id
                 dur = None
@@ -630,6 +728,11 @@ class _Checker:
                         ok = False
                 if n in self.atoms:
                     out.append((self.atoms[n], it, dur))
+                    self.expanded += 1
+                elif n in self._overlong:  # expanded once already: too long on its own
+                    self.error("too-long", f"choreography {n} expands to more than {MAX_USES} atoms", it.span,
+                               "lower the repeat counts")
+                    return False
                 elif n in self.choreos:
                     if n in stack:
                         cycle = frozenset(stack[stack.index(n):])
@@ -642,6 +745,8 @@ class _Checker:
                         continue
                     start = len(out)
                     ok &= self.expand(self.choreos[n].items, stack + (n,), out)
+                    if len(out) - start > MAX_USES:
+                        self._overlong.add(n)
                     if dur is not None and len(out) > start:
                         # a duration on a choreography's use bounds its last atom
                         a, node, _ = out[-1]
@@ -653,6 +758,7 @@ class _Checker:
                     # a placeholder: where the plant is after it is unknown, and the rule resumes
                     # at the next atom whose point is known
                     out.append((AtomInfo(None, n, "unknown", None, None, ok=False), it, None))  # type: ignore[arg-type]
+                    self.expanded += 1
                     ok = False
             elif isinstance(it, ast.Repeat):
                 count = int(it.count.value) if float(it.count.value).is_integer() else -1
@@ -677,6 +783,7 @@ class _Checker:
                                related=((body[-1][1].span, f"{last.name} ends at {last.target}"),
                                         (body[0][1].span, f"{first.name} begins at {first.source}")))
                     ok = False
+                self.expanded += count * len(body)
                 for k in range(count):
                     out.extend(body)
                     if k == 0 and count > 1:
@@ -691,7 +798,55 @@ class _Checker:
                 ok = False
         return ok
 
+    # -- memoised physics, within a budget ---------------------------------------------------
+
+    def _budget(self, key: Any, span: ast.Span) -> bool:
+        """Whether one more model computation (a point's stationarity, a controller design) may
+        run: identical ones are computed once; past :data:`MAX_DESIGNS` distinct ones, one
+        located ``too-many-designs`` error, and the rest are not checked."""
+        if key in self._computed:
+            return True
+        if len(self._computed) >= MAX_DESIGNS:
+            if not self._budget_reported:
+                self._budget_reported = True
+                self.error("too-many-designs", f"more than {MAX_DESIGNS:,} distinct points and controller "
+                           "designs: the points and atoms from here on are not checked", span,
+                           "a script needs few: reuse points and atoms (identical ones are designed once)")
+            return False
+        self._computed.add(key)
+        return True
+
+    def _stationary(self, x: NDArray) -> tuple[float, NDArray]:
+        key = x.tobytes()
+        if key not in self._residuals:
+            assert self.plant is not None
+            self._residuals[key] = self.plant.stationary_residual(x)
+        return self._residuals[key]
+
+    def _designed(self, cname: str, req: library.DesignRequest, key: Any) -> library.Design:
+        """``library.design(cname, req)``, checked finite; an identical request (``key``) is
+        designed once, its design or its error reused."""
+        cached = self._designs.get(key) if key is not None else None
+        if cached is None:
+            try:
+                d = library.design(cname, req)
+                _check_design(d)
+                cached = d
+            except (DmdlError, *NUMERIC_ERRORS) as exc:
+                cached = exc
+            if key is not None:
+                self._designs[key] = cached
+        if isinstance(cached, BaseException):
+            raise cached.with_traceback(None)
+        return cached
+
     def _bridge_hint(self, frm: str, to: str) -> str | None:
+        key = (frm, to)
+        if key not in self._bridges:  # once per pair: 10,000 chain breaks need not scan 10,000 atoms each
+            self._bridges[key] = self._find_bridge(frm, to)
+        return self._bridges[key]
+
+    def _find_bridge(self, frm: str, to: str) -> str | None:
         bridges = [a.name for a in self.atoms.values() if a.ok and a.source and a.target
                    and self.same_point(a.source, frm) and self.same_point(a.target, to)]
         if bridges:
@@ -753,11 +908,14 @@ class _Checker:
         return uses if ok and expanded else None
 
 
-_CONTRACT_KEYS = ("file", "line", "column", "end_line", "end_column", "code", "message", "hint")
+_CONTRACT_KEYS = ("file", "line", "column", "end_line", "end_column", "code", "message", "hint",
+                  "severity", "related")
 
 
 def _contract(d: Diagnostic) -> dict[str, Any]:
-    """A diagnostic as the ``--json`` contract has it: exactly these eight keys."""
+    """A diagnostic as the ``--json`` contract has it (docs/language.md, "Diagnostics"): exactly
+    these ten keys; ``related`` is a list (possibly empty) of located notes, each with ``file,
+    line, column, end_line, end_column, message``."""
     j = d.to_json()
     return {k: j.get(k) for k in _CONTRACT_KEYS}
 
@@ -789,6 +947,49 @@ def _region_invariant(region: library.Region, name: str) -> Callable[[], G.Guard
     return lambda: G.Level(lambda ctx: region.guard_margin(ctx.x), f"the region of attraction L({name})")
 
 
+def _model_not_finite(plant: Plant) -> str | None:
+    """Where the model's dynamics or linearisation are not finite (parameters such as
+    ``m2l2 = -1e308``), or None: checked at each named equilibrium and at the zero state."""
+    u0 = np.zeros(plant.n_inputs)
+    for name, x in [("the zero state", np.zeros(plant.n_states)), *plant.equilibria.items()]:
+        try:
+            f = plant.f(x, u0)
+            A, B = plant.linearize(x, u0)
+        except NUMERIC_ERRORS as exc:
+            return f"at {name}: {type(exc).__name__}"
+        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+            return f"its dynamics at {name}"
+    return None
+
+
+def _design_key(cname: str, req: library.DesignRequest) -> tuple[Any, ...] | None:
+    """What a design depends on, hashable; None when a parameter is not plain data (an orbit)."""
+    parts: list[Any] = []
+    for k, v in sorted(req.params.items()):
+        if isinstance(v, (int, float, str)) or v is None:
+            parts.append((k, v))
+        elif isinstance(v, np.ndarray) and v.dtype.kind in "fiu":
+            parts.append((k, v.shape, v.tobytes()))
+        else:
+            return None
+    u_eq = None if req.u_eq is None else np.asarray(req.u_eq, dtype=float).tobytes()
+    return (cname, req.kind, np.asarray(req.source, dtype=float).tobytes(),
+            np.asarray(req.target, dtype=float).tobytes(), u_eq, req.rate_hz, req.turns, tuple(parts))
+
+
+def _check_design(d: library.Design) -> None:
+    """A design whose numbers are not finite (a gain of NaN from weights of 1e308) fails."""
+    region = d.region
+    parts = [(key, v) for key, v in d.info.items()]
+    if region is not None:
+        parts += [(f"the region's {key}", getattr(region, key, None)) for key in ("K", "gain", "u_eff", "alpha0")]
+    for key, v in parts:
+        if isinstance(v, (int, float, complex, np.number, np.ndarray)):
+            arr = np.asarray(v)
+            if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+                raise FloatingPointError(f"{key} is not finite")
+
+
 def _matrix_or_scalar(v: Value) -> Any:
     if v.is_scalar:
         return float(v.as_number())
@@ -815,7 +1016,26 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
     ``start`` and ``x0_override`` replace the plant's declared start (the REPL checks a fragment
     against where the plant is now: the point it holds, and its measured state).  ``live``: the
     string may end on an open-ended hold (the REPL keeps it running until the next fragment).
+
+    Never raises: a failure inside the checker (a bug) is one ``internal-error`` diagnostic,
+    located at the plant declaration, so that ``dmdl check --json`` still prints its result.
     """
+    try:
+        with np.errstate(all="ignore"):  # what overflows is reported where it matters, not warned
+            return _check_script(script, start=start, x0_override=x0_override, live=live)
+    except ScriptErrors as exc:  # located already (an expression evaluated deep in a design)
+        return CheckResult(False, list(exc.diagnostics)[:MAX_KEPT], script.source, script.filename,
+                           script=script)
+    except Exception as exc:  # noqa: BLE001 - a bug in dmdl, reported as a result, not a crash
+        detail = str(exc).splitlines()[0][:200] if str(exc) else ""
+        diag = Diagnostic("internal-error", f"the checker failed on this script: {type(exc).__name__}"
+                          + (f": {detail}" if detail else ""), script.plant.span,
+                          "this is a bug in dmdl: please report it with the script")
+        return CheckResult(False, [diag], script.source, script.filename, script=script)
+
+
+def _check_script(script: ast.Script, *, start: str | None, x0_override: NDArray | None,
+                  live: bool) -> CheckResult:
     c = _Checker(script)
     c.check_plant()
     result = CheckResult(False, c.diags, script.source, script.filename, script=script)
@@ -858,9 +1078,10 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
     run = script.run
     if run is not None and x0 is not None and start_name is None and start is None:
         first_uses: list[tuple[AtomInfo, ast.Node, float | None]] = []
-        n_diags = len(c.diags)
+        n_diags, n_dropped = len(c.diags), c.dropped
         c.expand(run.items[:1], (), first_uses)
         del c.diags[n_diags:]  # only looking: the run line is checked (and reported) below
+        c.dropped = n_dropped
         if first_uses and first_uses[0][0].source:
             a0 = first_uses[0][0]
             assert a0.source is not None
@@ -878,9 +1099,10 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
         first = None
         if run is not None:
             tmp: list[tuple[AtomInfo, ast.Node, float | None]] = []
-            n_diags = len(c.diags)
+            n_diags, n_dropped = len(c.diags), c.dropped
             c.expand(run.items[:1], (), tmp)
             del c.diags[n_diags:]
+            c.dropped = n_dropped
             first = tmp[0][0].source if tmp else None
         if first is not None:
             start_name, x0 = first, c.points[first].state.copy()
@@ -921,7 +1143,8 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
     result.plant = plant
     errors = [d for d in _dedupe(c.diags) if d.severity == "error"]
     result.diagnostics = sorted(_dedupe(c.diags), key=lambda d: (d.span.line, d.span.column))
-    result.ok = not errors
+    result.dropped = c.dropped
+    result.ok = not errors and not c.dropped
     result.info = {"rate_hz": c.rate, "start": start_name, "winding": c.final_winding}
     if result.ok and uses and x0 is not None:
         result.plan = _plan(c, uses, x0, total, start_name or "", script.filename)
@@ -966,9 +1189,12 @@ class ScriptFileError(DmdlError, OSError):
 
 def check_file(path: str | Path) -> CheckResult:
     """Read, parse and check a script file; an unreadable file raises :class:`ScriptFileError`."""
+    from dmdl.parser.core import MAX_SCRIPT_BYTES
+
     name = str(path)
     try:
-        data = Path(path).read_bytes()
+        with open(path, "rb") as f:
+            data = f.read(MAX_SCRIPT_BYTES + 1)  # no further: /dev/zero, an endless pipe
     except IsADirectoryError:
         raise ScriptFileError(f"cannot read {name}: it is a directory") from None
     except OSError as exc:
@@ -984,7 +1210,14 @@ def check_bytes(data: bytes | str, filename: str) -> CheckResult:
         script = parse(data, filename)
     except ScriptErrors as exc:
         text = exc.source if exc.source else (data if isinstance(data, str) else data.decode("utf-8", "replace"))
-        return CheckResult(False, list(exc.diagnostics), text, filename)
+        return CheckResult(False, list(exc.diagnostics)[:MAX_KEPT], text, filename,
+                           dropped=max(len(exc.diagnostics) - MAX_KEPT, 0))
+    except Exception as exc:  # noqa: BLE001 - a bug in the parser: a result, not a crash
+        detail = str(exc).splitlines()[0][:200] if str(exc) else ""
+        diag = Diagnostic("internal-error", f"the parser failed on this script: {type(exc).__name__}"
+                          + (f": {detail}" if detail else ""), ast.Span(filename, 1, 1, 1, 2, 0, 1),
+                          "this is a bug in dmdl: please report it with the script")
+        return CheckResult(False, [diag], "", filename)
     return check_script(script)
 
 

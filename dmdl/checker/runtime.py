@@ -5,17 +5,24 @@ Names: the plant's state names (the measured state), its input names (the held i
 (time since the atom began, s), ``energy`` (the link energy of Section 4.2, where the plant has
 one), ``pi``.  Functions: abs, sin, cos, sqrt, wrap (to ``[-pi, pi)``).  Numbers may carry
 units (converted to SI).  Unknown names raise :class:`CompileError` with did-you-mean.
+
+The arithmetic is total: an overflow is +-inf (a comparison with it is simply true or false),
+and a value that is undefined at a sample (the square root or a non-integer power of a negative
+number, the sine of an infinite value, a division by zero, inf - inf) raises
+:class:`~dmdl.automaton.guards.GuardError`, which the executor turns into a clean fault
+(kind ``trigger``).  A part of a trigger that depends on no state is evaluated at check time,
+so ``theta1 >= 1e308^2`` or ``t > 1/0`` is a located check error, not a run-time surprise.
 """
 
 from __future__ import annotations
 
-__all__ = ["compile_expr", "CompileError", "RuntimeNames"]
+__all__ = ["compile_expr", "defined", "CompileError", "RuntimeNames"]
 
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from dmdl.automaton.guards import GuardContext
+from dmdl.automaton.guards import GuardContext, GuardError
 from dmdl.errors import did_you_mean
 from dmdl.parser import ast
 from dmdl.parser.units import UnitSyntaxError, parse_unit
@@ -55,17 +62,107 @@ def _input(i: int) -> Fn:
     return lambda c: float(c.u[i])
 
 
+def _defined(v: float, what: str) -> float:
+    if v != v:  # NaN
+        raise GuardError(f"{what} is undefined")
+    return v
+
+
+def _sqrt(v: float) -> float:
+    if v < 0:
+        raise GuardError(f"sqrt({v:.6g}) is undefined: the square root of a negative number")
+    return math.sqrt(v)
+
+
+def _periodic(name: str, fn: Callable[[float], float]) -> Callable[[float], float]:
+    def f(v: float) -> float:
+        if math.isinf(v):
+            raise GuardError(f"{name}({v}) is undefined")
+        return fn(v)
+
+    return f
+
+
+def _pow(a: float, b: float) -> float:
+    try:
+        r = a**b
+    except OverflowError:
+        # |a| > 1 raised to a large power: the magnitude is beyond floats
+        return math.inf if a > 0 or float(b).is_integer() and b % 2 == 0 else -math.inf
+    except ZeroDivisionError:
+        raise GuardError(f"{a:.6g} ^ {b:.6g} is undefined: zero to a negative power") from None
+    if isinstance(r, complex):
+        raise GuardError(f"{a:.6g} ^ {b:.6g} is not a real number: a negative base to a non-integer power")
+    return _defined(float(r), f"{a:.6g} ^ {b:.6g}")
+
+
+def _div(a: float, b: float) -> float:
+    if b == 0:
+        raise GuardError(f"{a:.6g} / 0 is undefined: a division by zero")
+    return _defined(a / b, f"{a:.6g} / {b:.6g}")
+
+
 _FUNCS: dict[str, Callable[[float], float]] = {
     "abs": abs,
-    "sin": math.sin,
-    "cos": math.cos,
-    "sqrt": lambda v: math.sqrt(v) if v >= 0 else math.nan,
-    "wrap": _wrap,
+    "sin": _periodic("sin", math.sin),
+    "cos": _periodic("cos", math.cos),
+    "sqrt": _sqrt,
+    "wrap": _periodic("wrap", _wrap),
 }
 
 
+def _free(e: ast.Expr) -> bool:
+    """True when ``e`` depends on the state, the input, the time or the energy."""
+    if isinstance(e, ast.Name):
+        return e.id != "pi"
+    if isinstance(e, ast.UnaryOp):
+        return _free(e.operand)
+    if isinstance(e, ast.BinOp):
+        return _free(e.left) or _free(e.right)
+    if isinstance(e, ast.Call):
+        return any(_free(a) for a in e.args)
+    return False
+
+
+_NO_CONTEXT = GuardContext(0.0, None, None)  # type: ignore[arg-type]  # a constant reads no context
+
+
+def defined(fn: Fn, text: str) -> Fn:
+    """``fn`` that raises :class:`GuardError` naming the trigger ``text`` where its value is NaN
+    (``inf - inf``, ``0 * inf``): a guard that cannot tell whether it fires."""
+
+    def checked(c: GuardContext) -> float:
+        v = fn(c)
+        if v != v:
+            raise GuardError(f"the trigger `{text}` is undefined (NaN) at this state")
+        return v
+
+    return checked
+
+
 def compile_expr(e: ast.Expr, names: RuntimeNames) -> Fn:
-    """A closure computing ``e`` from a :class:`GuardContext`."""
+    """A closure computing ``e`` from a :class:`GuardContext`.
+
+    A part that depends on no state is evaluated now; one that is undefined or not finite
+    (``1e308^2``, ``1/0``, ``sqrt(-1)``) is a :class:`CompileError` located at that part
+    (code ``bad-number``).
+    """
+    fn = _compile(e, names)
+    if not isinstance(e, ast.Number) and not _free(e):
+        try:
+            v = float(fn(_NO_CONTEXT))
+        except GuardError as exc:
+            raise CompileError("bad-number", f"this part of the trigger is undefined: {exc}", e.span,
+                               "a trigger compares finite numbers") from None
+        if not math.isfinite(v):
+            raise CompileError("bad-number", f"this part of the trigger is not finite (it evaluates to {v})",
+                               e.span, "a trigger compares finite numbers")
+        return _constant(v)
+    return fn
+
+
+def _compile(e: ast.Expr, names: RuntimeNames) -> Fn:
+    # sub-expressions go through compile_expr, so each constant part is folded and checked
     if isinstance(e, ast.Number):
         value = e.value
         if e.unit is not None:
@@ -74,6 +171,9 @@ def compile_expr(e: ast.Expr, names: RuntimeNames) -> Fn:
             except UnitSyntaxError as exc:
                 raise CompileError("unknown-unit", str(exc), e.span) from None
             value *= factor
+        if not math.isfinite(value):
+            raise CompileError("bad-number", f"this number is not finite ({value})", e.span,
+                               "a trigger compares finite numbers")
         return _constant(value)
     if isinstance(e, ast.Name):
         n = e.id
@@ -108,9 +208,9 @@ def compile_expr(e: ast.Expr, names: RuntimeNames) -> Fn:
         if op == "*":
             return lambda c: a(c) * b(c)
         if op == "/":
-            return lambda c: (a(c) / bv) if (bv := b(c)) != 0 else math.nan
+            return lambda c: _div(a(c), b(c))
         if op == "^":
-            return lambda c: a(c) ** b(c)
+            return lambda c: _pow(a(c), b(c))
         raise CompileError("bad-operator", f"unknown operator {op!r}", e.span)
     if isinstance(e, ast.Call):
         fname = e.func.id

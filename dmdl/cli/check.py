@@ -5,11 +5,15 @@ from __future__ import annotations
 __all__ = ["add_parser", "run"]
 
 import argparse
+import contextlib
 import json
+import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from dmdl.cli import EXIT_INVALID, EXIT_OK, EXIT_USAGE
+from dmdl.errors import plural
 
 HELP = """\
 Check a choreography script before anything moves: its syntax; its names (with did-you-mean),
@@ -21,11 +25,12 @@ with file:line:column, the source line with a caret, and a hint.
 
 examples:
   dmdl check scripts/swingup.chor
-  dmdl check scripts/swingup.chor --json          machine-readable result
-  dmdl check scripts/swingup.chor --automaton     the hybrid automaton's mode graph
-  dmdl check scripts/swingup.chor --dot modes.dot Graphviz (dot -Tpng modes.dot -o modes.png)
+  dmdl check scripts/swingup.chor --json            machine-readable result
+  dmdl check scripts/swingup.chor --automaton       the hybrid automaton's mode graph
+  dmdl check scripts/swingup.chor --dot modes.dot   Graphviz (dot -Tpng modes.dot -o modes.png)
 
-exit codes: 0 valid, 1 invalid, 2 usage error or unreadable file.
+exit codes: 0 valid, 1 invalid (also a file that is not text, or larger than 1 MiB), 2 usage
+error or unreadable file.  At most 50 diagnostics are shown, then a count of the rest.
 """
 
 
@@ -36,20 +41,54 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     p.add_argument("--automaton", action="store_true", help="print the mode graph of a valid script")
     p.add_argument("--dot", type=Path, metavar="PATH", help="write the mode graph as Graphviz to PATH")
+    p.add_argument("--force", action="store_true",
+                   help="let --dot replace a file that is not a DOT file dmdl wrote (never a symlink)")
     p.set_defaults(handler=run)
     return p
 
 
+@contextlib.contextmanager
+def stdout_to_stderr(active: bool) -> Iterator[None]:
+    """With ``active``, file descriptor 1 goes to fd 2 while the body runs: whatever a native
+    library prints (LAPACK's ``** On entry to DLASCL``) cannot break the one JSON document
+    ``--json`` prints on stdout afterwards."""
+    if not active:
+        yield
+        return
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):  # no fd 1 to protect
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def run(args: argparse.Namespace) -> int:
     from dmdl.checker import ScriptFileError, check_file
+    from dmdl.errors import DmdlError
+    from dmdl.io.outputs import DOT_HEADER, check_output, open_output
 
+    if args.dot:
+        try:
+            check_output(args.dot, "dot", force=args.force)  # before the work, not after
+        except DmdlError as exc:
+            print(f"dmdl check: error: --dot: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     try:
-        result = check_file(args.script)
+        with stdout_to_stderr(args.json):
+            result = check_file(args.script)
     except ScriptFileError as exc:
         if args.json:
             print(json.dumps({"ok": False, "errors": [{"file": str(args.script), "line": 0, "column": 0,
                                                          "end_line": 0, "end_column": 0, "code": "unreadable-file",
-                                                         "message": str(exc), "hint": None}], "atoms": []}))
+                                                         "message": str(exc), "hint": None, "severity": "error",
+                                                         "related": []}], "warnings": [], "atoms": []}))
         else:
             print(f"dmdl check: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -60,9 +99,11 @@ def run(args: argparse.Namespace) -> int:
         graph = build_graph(result.plan)
         if args.dot:
             try:
-                args.dot.write_text(graph.to_dot(args.script.stem), encoding="utf-8")
-            except OSError as exc:
-                print(f"dmdl check: error: cannot write {args.dot}: {exc.strerror}", file=sys.stderr)
+                with open_output(args.dot, "dot", force=args.force) as fh:
+                    fh.write(DOT_HEADER + graph.to_dot(args.script.stem))
+            except (DmdlError, OSError) as exc:
+                print(f"dmdl check: error: cannot write {args.dot}: {getattr(exc, 'strerror', None) or exc}",
+                      file=sys.stderr)
                 return EXIT_USAGE
     if args.json:
         out = result.to_json()
@@ -82,12 +123,11 @@ def run(args: argparse.Namespace) -> int:
                 print(f"ok: {args.script}: {plant}, no run line (declarations only; "
                       f"`dmdl repl {args.script}` runs fragments of them){where}")
             else:
-                print(f"ok: {args.script}: {plant}, {n} atom uses ({string}){where}")
+                print(f"ok: {args.script}: {plant}, {plural(n, 'atom use')} ({string}){where}")
             if graph is not None and args.automaton:
                 print(graph.to_text())
             if args.dot:
                 print(f"wrote {args.dot}")
         else:
-            n_err = sum(d.severity == "error" for d in result.diagnostics)
-            print(f"{args.script}: {n_err} error{'s' if n_err != 1 else ''}", file=sys.stderr)
+            print(f"{args.script}: {plural(result.n_errors, 'error')}", file=sys.stderr)
     return EXIT_OK if result.ok else EXIT_INVALID

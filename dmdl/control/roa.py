@@ -219,7 +219,8 @@ class Region:
         ``"line"`` (rank ``A = n - 1``: a hyper-cylinder along ``Ker A``, Remark 4.1.2) or
         ``"point"`` (several inputs: only ``E(K, 0)``).
     empty : bool
-        True when the feed-forward ``u_eq`` uses the whole bound (``u_max - |u_eq| <= 0``); then
+        True when the feed-forward ``u_eq`` uses the whole bound (``u_max - |u_eq| <= 0``), or
+        what it leaves is so small that ``alpha_0`` underflows to 0; then
         :meth:`contains` is False everywhere and :meth:`margin` is negative everywhere.
     stationary : StationarySet or None
         The stationary set (single input, non-empty region).
@@ -270,6 +271,9 @@ class Region:
             self.alpha0 = 0.0
         else:
             self.alpha0 = float(np.min(self.u_eff**2 / self._kkk))
+            if not (self.alpha0 > 0.0 and math.isfinite(self.alpha0) and math.sqrt(self.alpha0) > 0.0):
+                # a bound so small that u_eff^2 underflows (4.9e-324): no state fits inside
+                self.empty, self.alpha0 = True, 0.0
         self._box_scale = np.sqrt(np.diag(K))
 
     # -- the ellipsoids -------------------------------------------------------------------
@@ -483,7 +487,8 @@ class Region:
         if np.any(self.u_eq != 0.0):
             bound += f" with feed-forward u_eq = {_fmt(self.u_eq)} (u_eff = {_fmt(self.u_eff)})"
         if self.empty:
-            return f"empty region of attraction: the feed-forward uses the whole bound ({bound})"
+            why = "the feed-forward uses the whole bound" if np.any(self.u_eff <= 0.0) else "the bound underflows"
+            return f"empty region of attraction: {why} ({bound})"
         if self.kind == "point":
             text = f"ellipsoid E(K, 0) around {_fmt(self.center)}: dx'K dx <= {self.alpha0:.4g} ({bound})"
         elif self.kind == "line":

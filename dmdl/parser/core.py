@@ -9,10 +9,11 @@ choreography references from atom references.  Whatever goes wrong, the caller g
 
 from __future__ import annotations
 
-__all__ = ["parse", "parse_file", "MAX_DEPTH"]
+__all__ = ["parse", "parse_file", "MAX_DEPTH", "MAX_SCRIPT_BYTES", "too_large"]
 
 import gc
 import os
+import re
 from dataclasses import replace
 from typing import Any, cast
 
@@ -40,17 +41,19 @@ def parse(text: str | bytes, filename: str = "<string>") -> ast.Script:
         two run lines, positional controller parameters...).
     """
     if isinstance(text, (bytes, bytearray)):
+        if len(text) > MAX_SCRIPT_BYTES:
+            raise ScriptErrors([too_large(filename)], None)
         text = _decode(bytes(text), filename)
+    elif isinstance(text, str) and len(text) > MAX_SCRIPT_BYTES // 4 and (
+            len(text) > MAX_SCRIPT_BYTES or len(text.encode("utf-8", "surrogatepass")) > MAX_SCRIPT_BYTES):
+        raise ScriptErrors([too_large(filename)], None)
     if not isinstance(text, str):
         raise ScriptErrors([Diagnostic("not-text", f"expected the script as str or bytes, got "
                                        f"{type(text).__name__}", _start(filename))])
     if text.startswith("\ufeff"):
         text = text[1:]
-    nul = text.find("\x00")
-    if nul != -1:
-        raise ScriptErrors([Diagnostic(
-            "binary-file", "this is not a text file: it contains a NUL byte",
-            span_at(text, filename, nul, nul + 1), "a choreography script is UTF-8 text")], None)
+    if "\x00" in text:
+        raise ScriptErrors([_not_text(text, filename)], None)
     parser, builder = get_parser()
     with PARSER_LOCK:
         builder.file = filename
@@ -91,7 +94,7 @@ def parse_file(path: str | os.PathLike[str]) -> ast.Script:
     name = os.fspath(path)
     try:
         with open(name, "rb") as f:
-            data = f.read()
+            data = f.read(MAX_SCRIPT_BYTES + 1)  # enough to tell a script too large
     except OSError as err:
         raise ScriptErrors([Diagnostic("unreadable-file", f"cannot read the script: {err.strerror or err}",
                                        _start(name))]) from None
@@ -102,28 +105,57 @@ def _start(file: str) -> ast.Span:
     return ast.Span(file, 1, 1, 1, 2, 0, 0)
 
 
+#: The largest script accepted, in bytes (1 MiB: a hundred times the 10,000-atom benchmark).
+#: Larger input is one ``too-large`` diagnostic, read no further than this plus one byte (so
+#: ``/dev/zero`` or an endless pipe ends at once); it bounds the time and memory of a check.
+MAX_SCRIPT_BYTES = 1 << 20
+
+
+def too_large(filename: str) -> Diagnostic:
+    """The one diagnostic of a script over :data:`MAX_SCRIPT_BYTES` (its source is not shown)."""
+    size = f"{MAX_SCRIPT_BYTES >> 20} MiB" if MAX_SCRIPT_BYTES % (1 << 20) == 0 else f"{MAX_SCRIPT_BYTES >> 10} KiB"
+    return Diagnostic("too-large", f"the script is larger than {size} ({MAX_SCRIPT_BYTES:,} bytes), "
+                      "the most dmdl reads", _start(filename),
+                      "is this the script you meant? split a generated string into choreographies and `repeat`")
+
+
 def _decode(data: bytes, filename: str) -> str:
     if data.startswith(b"\xef\xbb\xbf"):
         data = data[3:]
-    nul = data.find(b"\x00")
     try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        if nul != -1 and nul < err.start:
-            err_pos = nul
-            msg = "this is not a text file: it contains a NUL byte"
-            code = "binary-file"
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        # each undecodable byte becomes one lone surrogate U+DC80..U+DCFF: one column each
+        raise ScriptErrors([_not_text(data.decode("utf-8", "surrogateescape"), filename)], None) from None
+
+
+#: what makes a file binary, once it is (a NUL, or not UTF-8): a control character other than
+#: tab, line feed, carriage return, form feed and vertical tab (C0, DEL, C1), or an undecodable
+#: byte (a lone surrogate of the ``surrogateescape`` decoding)
+_NOT_TEXT = re.compile("[\x00-\x08\x0e-\x1f\x7f-\x9f\udc80-\udcff]")
+
+
+def _not_text(text: str, filename: str) -> Diagnostic:
+    """The one diagnostic of an input that is not text (it has a NUL byte, or is not UTF-8):
+    ``binary-file`` or ``not-utf8``, located at the first byte that makes it so (a control byte,
+    a NUL or an undecodable byte), the byte shown escaped, never raw.  Its source line is not
+    rendered (see :data:`dmdl.parser.diagnostics.NOT_TEXT_CODES`)."""
+    m = _NOT_TEXT.search(text)
+    pos = m.start() if m else max(text.find("\x00"), 0)
+    o = ord(text[pos]) if text else 0
+    if 0xDC80 <= o <= 0xDCFF:
+        code, msg = "not-utf8", f"the file is not valid UTF-8: byte `\\x{o - 0xDC00:02x}` cannot be decoded"
+        hint = "save the script as UTF-8 text"
+    else:
+        code = "binary-file"
+        if o == 0:
+            msg = "this is not a text file: it contains a NUL byte (`\\x00`)"
+        elif o < 128:
+            msg = f"this is not a text file: it contains the control byte `\\x{o:02x}`"
         else:
-            err_pos = err.start
-            msg = f"the file is not valid UTF-8: byte 0x{data[err.start]:02x} cannot be decoded"
-            code = "not-utf8"
-        prefix = data[:err_pos].decode("utf-8", errors="replace")
-        line = prefix.count("\n") + 1
-        col = len(prefix) - (prefix.rfind("\n") + 1) + 1
-        span = ast.Span(filename, line, col, line, col + 1, len(prefix), len(prefix) + 1)
-        shown = prefix + "\ufffd" + data[err_pos + 1 :].decode("utf-8", errors="replace")
-        raise ScriptErrors([Diagnostic(code, msg, span, "save the script as UTF-8 text")], shown) from None
-    return text
+            msg = f"this is not a text file: it contains the control character U+{o:04X}"
+        hint = "a choreography script is UTF-8 text: is this the script you meant?"
+    return Diagnostic(code, msg, span_at(text, filename, pos, pos + 1), hint)
 
 
 def _syntax(err: UnexpectedInput, text: str, filename: str, parser: Any) -> Diagnostic:
@@ -218,6 +250,8 @@ def _too_deep_node(root: Any) -> Any:
     stack: list[tuple[Any, int]] = [(root, 0)]
     while stack:
         node, depth = stack.pop()
+        if isinstance(node, ast.Span):  # a Matrix's row spans: positions, not nodes
+            continue
         if depth > MAX_DEPTH:
             return node
         fields = getattr(node, "__dataclass_fields__", None)

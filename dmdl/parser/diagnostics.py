@@ -15,14 +15,26 @@ not only the first) and is a :class:`dmdl.errors.ScriptError`, hence a ``ValueEr
 
 from __future__ import annotations
 
-__all__ = ["Diagnostic", "ScriptErrors", "render_span"]
+__all__ = ["Diagnostic", "ScriptErrors", "render_span", "NOT_TEXT_CODES"]
 
+import functools
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from dmdl.errors import ScriptError
 from dmdl.parser.ast import Span
+
+#: the codes of an input that is not text (a binary file, bytes that are not UTF-8): rendered
+#: without a source line, which would be noise (its location and the bad byte, escaped, are in
+#: the message)
+NOT_TEXT_CODES = frozenset({"binary-file", "not-utf8", "too-large"})
+
+#: the widest source excerpt a diagnostic shows: a longer line is cut to a window of about this
+#: many columns around the caret, with ``…`` where it was cut (a 1 MiB line is not repeated)
+WINDOW = 120
+#: the longest message or hint rendered (one quoting a 100,000-character name is cut, with ``…``)
+MAX_TEXT = 500
 
 
 @dataclass(frozen=True)
@@ -51,12 +63,12 @@ class Diagnostic:
         """``file:line:col: error[code]: message``, the source line with the span underlined,
         the hint, then each related place the same way as a ``note``."""
         s = self.span
-        lines = [f"{s.file}:{s.line}:{s.column}: {self.severity}[{self.code}]: {self.message}"]
-        lines.extend(render_span(s, source))
+        lines = [f"{s.file}:{s.line}:{s.column}: {self.severity}[{self.code}]: {_clip(self.message)}"]
+        lines.extend(render_span(s, None if self.code in NOT_TEXT_CODES else source))
         if self.hint:
-            lines.append(f"hint: {self.hint}")
+            lines.append(f"hint: {_clip(self.hint)}")
         for rspan, note in self.related:
-            lines.append(f"{rspan.file}:{rspan.line}:{rspan.column}: note: {note}")
+            lines.append(f"{rspan.file}:{rspan.line}:{rspan.column}: note: {_clip(note)}")
             lines.extend(render_span(rspan, source if rspan.file == s.file else None))
         return "\n".join(lines)
 
@@ -71,8 +83,8 @@ class Diagnostic:
             "end_line": s.end_line,
             "end_column": s.end_column,
             "code": self.code,
-            "message": self.message,
-            "hint": self.hint,
+            "message": _clip(self.message),
+            "hint": _clip(self.hint) if self.hint is not None else None,
             "severity": self.severity,
             "related": [
                 {
@@ -81,7 +93,7 @@ class Diagnostic:
                     "column": r.column,
                     "end_line": r.end_line,
                     "end_column": r.end_column,
-                    "message": note,
+                    "message": _clip(note),
                 }
                 for r, note in self.related
             ],
@@ -96,25 +108,52 @@ def render_span(span: Span, source: str | None) -> list[str]:
     """
     if source is None:
         return []
-    src_lines = source.splitlines()
+    src_lines = _lines(source)
     if not 1 <= span.line <= len(src_lines):
         # a span at the very end of a file that ends with a newline: show an empty line
         if span.line == len(src_lines) + 1:
-            src_lines = [*src_lines, ""]
+            src_lines = (*src_lines, "")
         else:
             return []
-    # control characters (a NUL in a binary file...) are shown as one replacement character
-    # each, so the terminal gets no raw bytes and the caret stays under its column
-    text = "".join(" " if ch == "\t" else ("\ufffd" if ord(ch) < 32 or ord(ch) == 127 else ch)
-                   for ch in src_lines[span.line - 1])
+    line = src_lines[span.line - 1]
     width = len(str(span.line))
     start = max(span.column - 1, 0)
     if span.end_line == span.line:
         end = max(span.end_column - 1, start + 1)
     else:
-        end = max(len(text), start + 1)
+        end = max(len(line), start + 1)
+    # a long line: a window of WINDOW columns around the caret (its start a third of the way
+    # in), with an ellipsis where the line was cut
+    lo, hi = 0, len(line)
+    if len(line) > WINDOW:
+        lo = min(max(start - WINDOW // 3, 0), max(len(line) - WINDOW, 0))
+        hi = min(lo + WINDOW, len(line))
+    end = min(end, max(hi, start + 1))
+    # control characters (C0, DEL, C1; a lone surrogate of an undecodable byte) are shown as
+    # one replacement character each, so the terminal gets no raw bytes and the caret stays
+    # under its column
+    text = "".join(" " if ch == "\t" else ("\ufffd" if _unprintable(ch) else ch)
+                   for ch in line[lo:hi])
+    pre = "\u2026" if lo > 0 else ""
+    post = "\u2026" if hi < len(line) else ""
     gutter = " " * width
-    return [f" {span.line} | {text}", f" {gutter} | {' ' * start}{'^' * (end - start)}"]
+    caret = " " * (start - lo + len(pre)) + "^" * (end - start)
+    return [f" {span.line} | {pre}{text}{post}", f" {gutter} | {caret}"]
+
+
+@functools.lru_cache(maxsize=4)
+def _lines(source: str) -> tuple[str, ...]:
+    """The lines of ``source``, split once per source (not once per diagnostic rendered)."""
+    return tuple(source.splitlines())
+
+
+def _clip(text: str, n: int = MAX_TEXT) -> str:
+    return text if len(text) <= n else text[:n - 1] + "\u2026"
+
+
+def _unprintable(ch: str) -> bool:
+    o = ord(ch)
+    return o < 32 or 127 <= o < 160 or 0xD800 <= o < 0xE000
 
 
 class ScriptErrors(ScriptError):

@@ -23,11 +23,20 @@ from typing import Union
 
 import numpy as np
 
-from dmdl.errors import did_you_mean
+from dmdl.errors import did_you_mean, plural
 from dmdl.parser import ast
 from dmdl.parser.ast import Span
 from dmdl.parser.diagnostics import Diagnostic, ScriptErrors
-from dmdl.parser.units import FREQUENCY, PLAIN, TIME, UNITS, Dimension, UnitSyntaxError, parse_unit
+from dmdl.parser.units import (
+    FREQUENCY,
+    MAX_UNIT_EXPONENT,
+    PLAIN,
+    TIME,
+    UNITS,
+    Dimension,
+    UnitSyntaxError,
+    parse_unit,
+)
 
 EnvValue = Union["Value", float, int, np.ndarray]
 
@@ -35,6 +44,16 @@ CONSTANTS: dict[str, float] = {"pi": math.pi}
 
 #: the largest eye(n) / zeros(n) a script may ask for (a guard against eye(1e9))
 _MAX_SIZE = 1000
+#: the most entries a vector or matrix may have (written out, or made by diag/eye/zeros/ones or
+#: an operation): a guard of time and memory (``diag`` of 15,000 entries would be 1.8 GB); the
+#: plants have at most a few states, so no real weight comes near it
+MAX_ENTRIES = 10_000
+
+
+def _check_entries(n: int, what: str, span: Span | None) -> None:
+    if n > MAX_ENTRIES:
+        raise _fail("too-many-entries", f"{what} would have {n:,} entries, more than the {MAX_ENTRIES:,} "
+                    "a value may have", span, "the plants have a few states: their weights are small matrices")
 
 
 class ExpressionError(ScriptErrors):
@@ -85,7 +104,7 @@ class Value:
             unit = self.dim.unit()
             return f"{self.dim.describe()}, {_fmt(self.data)}{' ' + unit if unit else ''}"
         if self.data.ndim == 1:
-            return f"a vector of {self.data.shape[0]} entries"
+            return f"a vector of {plural(self.data.shape[0], 'entry', 'entries')}"
         return f"a {self.data.shape[0]}x{self.data.shape[1]} matrix"
 
     # -- conversions
@@ -143,7 +162,7 @@ class Value:
         v = self.as_number()
         if not float(v).is_integer():
             raise _fail("not-integer", f"expected a whole number, got {_fmt(v)}", self.span,
-                        f"write {round(v)}")
+                        f"write {round(v)}" if math.isfinite(v) else None)
         n = int(v)
         if minimum is not None and n < minimum:
             raise _fail("out-of-range", f"expected a whole number >= {minimum}, got {n}", self.span)
@@ -169,8 +188,8 @@ class Value:
             raise _fail("wrong-shape", f"expected a vector{_of(n)}, got {self.describe()}", self.span,
                         "write a vector as [a, b, ...]")
         if n is not None and arr.shape[0] != n:
-            raise _fail("wrong-shape", f"expected a vector of {n} entries, got {arr.shape[0]}",
-                        self.span, f"write {n} entries: [{', '.join(['0'] * n)}]" if n <= 8 else None)
+            raise _fail("wrong-shape", f"expected a vector of {plural(n, 'entry', 'entries')}, got {arr.shape[0]}",
+                        self.span, f"write {plural(n, 'entry', 'entries')}: [{', '.join(['0'] * n)}]" if n <= 8 else None)
         self._check_dim(dim, "vector")
         return arr.copy()
 
@@ -190,10 +209,10 @@ class Value:
             got = (f"a {arr.shape[0]}x{arr.shape[1]} matrix" if not isinstance(self.data, float)
                    else "a scalar")
             if isinstance(self.data, np.ndarray) and self.data.ndim == 1:
-                got = f"a vector of {self.data.shape[0]} entries"
+                got = f"a vector of {plural(self.data.shape[0], 'entry', 'entries')}"
             hint = None
             if want_r == want_c:
-                hint = f"`diag(...)` with {want_r} entries or `eye({want_r})` give a {want_r}x{want_r} matrix"
+                hint = f"`diag(...)` with {plural(want_r, 'entry', 'entries')} or `eye({want_r})` give a {want_r}x{want_r} matrix"
             raise _fail("wrong-shape", f"expected a {want_r}x{want_c} matrix, got {got}", self.span, hint)
         self._check_dim(dim, "matrix")
         return arr.copy()
@@ -205,7 +224,7 @@ class Value:
 
 
 def _of(n: int | None) -> str:
-    return f" of {n} entries" if n is not None else ""
+    return f" of {plural(n, 'entry', 'entries')}" if n is not None else ""
 
 
 # ---------------------------------------------------------------- evaluation
@@ -237,16 +256,32 @@ def _eval(e: ast.Expr, env: Mapping[str, EnvValue]) -> Value:
 
 def _number(e: ast.Number, env: Mapping[str, EnvValue]) -> Value:
     if e.unit is None:
+        if not math.isfinite(e.value):
+            raise _bad_number(e)
         return Value(e.value, PLAIN, e.span)
     cached = _unit_cache.get(e.unit)
     if cached is None:
         try:
             cached = parse_unit(e.unit)
         except UnitSyntaxError as err:
-            raise _fail("unknown-unit", str(err), e.span, f"units are {', '.join(UNITS)}") from None
-        _unit_cache[e.unit] = cached
+            hint = (f"write an exponent from -{MAX_UNIT_EXPONENT} to {MAX_UNIT_EXPONENT}: `s^2`, `rad/s^2`"
+                    if err.code == "bad-unit" else f"units are {', '.join(UNITS)}")
+            raise _fail(err.code, str(err), e.span, hint) from None
+        if len(_unit_cache) < 1000:
+            _unit_cache[e.unit] = cached
     factor, dim = cached
-    return _finite(Value(e.value * factor, dim, e.span))
+    v = e.value * factor
+    if not math.isfinite(v):
+        raise _bad_number(e)
+    return Value(v, dim, e.span)
+
+
+def _bad_number(e: ast.Number) -> ExpressionError:
+    """A literal that is not a finite float (``1e309``; ``1e300 ms^-12`` after its unit)."""
+    text = e.text if len(e.text) <= 24 else e.text[:20] + "..."
+    unit = f" {e.unit}" if e.unit else ""
+    return _fail("bad-number", f"the number `{text}`{unit} is out of range: it overflows to infinity",
+                 e.span, "numbers must be finite: floats reach about 1.8e308")
 
 
 def _to_value(v: EnvValue, span: Span) -> Value:
@@ -310,6 +345,7 @@ def _binop(e: ast.BinOp, env: Mapping[str, EnvValue]) -> Value:
             return _finite(Value(_norm(data), dim, e.span))
         ad, bd = np.asarray(a.data), np.asarray(b.data)
         if ad.ndim == 2 and ad.shape[1] == bd.shape[0]:
+            _check_entries(ad.shape[0] * (bd.shape[1] if bd.ndim == 2 else 1), "the product", e.span)
             return _finite(Value(_norm(ad @ bd), dim, e.span))
         raise _fail("wrong-shape", f"cannot multiply {a.describe()} by {b.describe()}", e.span,
                     "`*` is scalar times anything, or matrix times vector/matrix with matching sizes")
@@ -383,17 +419,19 @@ def _entries(items: tuple[ast.Expr, ...], env: Mapping[str, EnvValue], what: str
 
 
 def _vector(e: ast.Vector, env: Mapping[str, EnvValue]) -> Value:
+    _check_entries(len(e.items), "this vector", e.span)
     vals, dim = _entries(e.items, env, "vector")
     return Value(np.array(vals, dtype=float), dim, e.span)
 
 
 def _matrix(e: ast.Matrix, env: Mapping[str, EnvValue]) -> Value:
     width = len(e.rows[0])
+    _check_entries(sum(len(r) for r in e.rows), "this matrix", e.span)
     rows: list[list[float]] = []
     dim: Dimension | None = None
     for i, (row, rspan) in enumerate(zip(e.rows, e.row_spans)):
         if len(row) != width:
-            raise _fail("ragged-matrix", f"row {i + 1} of the matrix has {len(row)} entries, "
+            raise _fail("ragged-matrix", f"row {i + 1} of the matrix has {plural(len(row), 'entry', 'entries')}, "
                         f"row 1 has {width}", rspan, "every row of a matrix has the same length")
         vals, rdim = _entries(row, env, "matrix")
         if dim is None:
@@ -429,7 +467,10 @@ def _f_diag(args: list[Value], e: ast.Call) -> Value:
         v = args[0]
         if np.ndim(v.data) != 1:
             raise _fail("wrong-shape", f"diag() takes scalars or one vector, got {v.describe()}", v.span)
+        n = int(np.shape(v.data)[0])
+        _check_entries(n * n, f"diag() of {n:,} entries", e.span)
         return Value(np.diag(v.data), v.dim, e.span)
+    _check_entries(len(args) ** 2, f"diag() of {len(args):,} entries", e.span)
     vals: list[float] = []
     dim_seen: Dimension | None = None
     for v in args:
@@ -453,6 +494,7 @@ def _nargs(name: str, args: list[Value], e: ast.Call, lo: int, hi: int) -> None:
 def _f_eye(args: list[Value], e: ast.Call) -> Value:
     _nargs("eye", args, e, 1, 1)
     n = _size(args[0], "the size of eye()")
+    _check_entries(n * n, f"eye({n})", e.span)
     return Value(np.eye(n), PLAIN, e.span)
 
 
@@ -464,6 +506,7 @@ def _filled(value: float) -> Callable[[list[Value], ast.Call], Value]:
         if len(args) == 1:
             return Value(np.full(r, value), PLAIN, e.span)
         c = _size(args[1], f"the size of {name}()")
+        _check_entries(r * c, f"{name}({r}, {c})", e.span)
         return Value(np.full((r, c), value), PLAIN, e.span)
 
     return f

@@ -274,15 +274,15 @@ def character_diagnostic(text: str, file: str, pos: int) -> Diagnostic:
     span = span_at(text, file, pos, pos + 1)
     code = f"U+{ord(ch):04X}"
     hint = _CHAR_HINTS.get(ch)
-    if ord(ch) > 127:
+    if ord(ch) < 32 or 127 <= ord(ch) < 160:  # C0, DEL, C1: named by code point, never echoed
+        msg = f"unexpected control character {code}"
+        hint = hint or "remove it (is this a text file?)"
+    elif ord(ch) > 127:
         uname = unicodedata.name(ch, "unnamed character")
         msg = f"unexpected character `{ch}` ({code} {uname})"
         if hint is None:
             hint = ("names are ASCII letters, digits and `_`; operators are ASCII"
                     if ch.isalpha() else "use ASCII characters only")
-    elif ord(ch) < 32 or ord(ch) == 127:
-        msg = f"unexpected control character {code}"
-        hint = hint or "remove it (is this a text file?)"
     else:
         msg = f"unexpected character `{ch}`"
     return Diagnostic("unexpected-character", msg, span, hint)

@@ -13,7 +13,8 @@ The time exponent is strict: ``for 2 Hz`` and ``rate 3 s`` are errors.
 
 from __future__ import annotations
 
-__all__ = ["Dimension", "PLAIN", "TIME", "FREQUENCY", "ANGLE", "UNITS", "parse_unit", "UnitSyntaxError"]
+__all__ = ["Dimension", "PLAIN", "TIME", "FREQUENCY", "ANGLE", "UNITS", "parse_unit", "UnitSyntaxError",
+           "MAX_UNIT_EXPONENT"]
 
 import math
 import re
@@ -102,8 +103,36 @@ UNITS: dict[str, tuple[float, Dimension]] = {
 _UNIT_RE = re.compile(r"^([A-Za-z]+)(?:\^(-?[0-9]+))?(?:/([A-Za-z]+)(?:\^([0-9]+))?)?$")
 
 
+#: the largest exponent a unit may carry (``s^12``, ``rad/s^12``): far beyond any physical use
+#: (the language needs at most ``s^2``), and small enough that every unit factor is a finite,
+#: nonzero float (``ms^-400`` would overflow, ``s/ms^400`` underflow to 0)
+MAX_UNIT_EXPONENT = 12
+
+
 class UnitSyntaxError(ValueError):
-    """A unit text that is not a known unit (the parser turns it into a located diagnostic)."""
+    """A unit text that is not a known unit (the parser turns it into a located diagnostic).
+
+    ``code`` is the diagnostic's code: ``unknown-unit``, or ``bad-unit`` for a known unit with an
+    exponent beyond :data:`MAX_UNIT_EXPONENT`."""
+
+    def __init__(self, message: str, code: str = "unknown-unit"):
+        super().__init__(message)
+        self.code = code
+
+
+def _exponent(digits: str, text: str) -> int:
+    """The exponent written ``digits`` (``"2"``, ``"-1"``), at most :data:`MAX_UNIT_EXPONENT`
+    in size (the length is checked before ``int``: Python refuses to convert 4,301 digits)."""
+    body = digits.lstrip("-").lstrip("0") or "0"
+    p = int(body) if len(body) <= 3 else MAX_UNIT_EXPONENT + 1
+    if p > MAX_UNIT_EXPONENT:
+        raise UnitSyntaxError(f"the exponent of the unit {_clip(text)} is too large (at most "
+                              f"{MAX_UNIT_EXPONENT} in size)", "bad-unit")
+    return -p if digits.startswith("-") else p
+
+
+def _clip(text: str, n: int = 40) -> str:
+    return repr(text) if len(text) <= n else repr(text[:n]) + "..."
 
 
 def parse_unit(text: str) -> tuple[float, Dimension]:
@@ -114,15 +143,15 @@ def parse_unit(text: str) -> tuple[float, Dimension]:
     """
     m = _UNIT_RE.match(text)
     if m is None:
-        raise UnitSyntaxError(f"malformed unit {text!r}")
+        raise UnitSyntaxError(f"malformed unit {_clip(text)}")
     num, p_num, den, p_den = m.groups()
     factor, dim = _lookup(num)
     if p_num is not None:
-        p = int(p_num)
+        p = _exponent(p_num, text)
         factor, dim = factor**p, dim**p
     if den is not None:
         f2, d2 = _lookup(den)
-        p = int(p_den) if p_den is not None else 1
+        p = _exponent(p_den, text) if p_den is not None else 1
         factor, dim = factor / f2**p, dim / d2**p
     return factor, dim
 
