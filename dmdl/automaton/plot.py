@@ -8,20 +8,84 @@ hold's point in that link's plane.
 
 from __future__ import annotations
 
-__all__ = ["plot_run", "PlotUnavailable"]
+__all__ = ["plot_run", "plot_path", "PlotUnavailable", "PlotPathError"]
 
+import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from dmdl import __version__
 from dmdl.automaton.history import History
 from dmdl.automaton.plan import Plan
 from dmdl.errors import DmdlError
+from dmdl.io.outputs import MARK, OutputError, check_output, open_output
 
 
 class PlotUnavailable(DmdlError, ImportError):
     """matplotlib is not installed."""
+
+
+class PlotPathError(DmdlError, ValueError):
+    """The picture cannot be written there: no such directory, not writable, unknown format."""
+
+
+def _need_matplotlib() -> Any:
+    try:
+        import matplotlib
+    except ImportError:
+        raise PlotUnavailable(
+            "plotting needs matplotlib: install the plot extra with  pip install 'dmdl[plot]'"
+        ) from None
+    return matplotlib
+
+
+def plot_path(path: str | Path, *, force: bool = False) -> Path:
+    """The file :func:`plot_run` writes for ``path``, checked so that a run can refuse a bad
+    ``--plot`` before it starts.
+
+    As matplotlib's ``savefig`` does, the format is the suffix (any case) and a name without
+    one gets matplotlib's default format, ``.png``, appended: ``run`` writes ``run.png``.
+    Raises :class:`PlotUnavailable` without matplotlib, :class:`PlotPathError` for a format
+    matplotlib cannot write, a directory that does not exist, a place that is not writable, a
+    symlink, or an existing file that is not a picture dmdl drew (unless ``force``; see
+    :mod:`dmdl.io.outputs`).
+    """
+    matplotlib = _need_matplotlib()
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    out = Path(path)
+    if out.is_dir() or str(path).endswith((os.sep, "/")):
+        raise PlotPathError(f"cannot write the plot to {path}: it is a directory (give a file name, "
+                            f"e.g. {out / 'run.png'})")
+    fmt = os.path.splitext(out.name)[1][1:].lower()
+    if not fmt:
+        fmt = str(matplotlib.rcParams["savefig.format"]).lower()
+        out = out.with_name(f"{out.name}.{fmt}")
+    supported = FigureCanvasBase.get_supported_filetypes()
+    if fmt not in supported or fmt == "pgf":  # pgf needs a LaTeX installation
+        known = ", ".join(f".{k}" for k in sorted(supported) if k != "pgf")
+        raise PlotPathError(f"cannot write the plot to {out}: unsupported picture format .{fmt} "
+                            f"(supported: {known})")
+    parent = out.parent
+    if not parent.is_dir():
+        raise PlotPathError(f"cannot write the plot to {out}: the directory {parent} does not exist")
+    if out.is_dir():
+        raise PlotPathError(f"cannot write the plot to {out}: it is a directory")
+    if not os.access(out if out.exists() else parent, os.W_OK):
+        raise PlotPathError(f"cannot write the plot to {out}: permission denied")
+    try:
+        check_output(out, "plot", force=force)
+    except OutputError as exc:
+        raise PlotPathError(str(exc)) from None
+    return out
+
+
+def _metadata(fmt: str) -> dict[str, str] | None:
+    """dmdl's mark in the picture (what lets the next run overwrite it; dmdl.io.outputs)."""
+    mark = f"{MARK} {__version__} (matplotlib)"
+    return {"png": {"Software": mark}, "svg": {"Creator": mark}, "pdf": {"Creator": mark}}.get(fmt)
 
 
 def _link_index(plan: Plan) -> tuple[int, int] | None:
@@ -35,8 +99,10 @@ def _link_index(plan: Plan) -> tuple[int, int] | None:
     return None
 
 
-def plot_run(history: History, plan: Plan, path: str | Path, result: Any = None) -> Path:
-    """Write the run's picture to ``path`` (PNG, SVG or PDF by suffix)."""
+def plot_run(history: History, plan: Plan, path: str | Path, result: Any = None, *, force: bool = False) -> Path:
+    """Write the run's picture to ``path`` (PNG, SVG or PDF by suffix; see :func:`plot_path`,
+    which gives the file written, also returned)."""
+    out = plot_path(path, force=force)
     try:
         import matplotlib
 
@@ -108,9 +174,16 @@ def plot_run(history: History, plan: Plan, path: str | Path, result: Any = None)
         ph.set_title("link phase portrait; grey: each hold's region L (slice)", fontsize=9)
         ph.legend(fontsize=8, loc="lower right")
         ph.grid(alpha=0.3)
-    out = Path(path)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    fmt = out.suffix[1:].lower()
+    try:
+        with open_output(out, "plot", force=force, binary=True) as fh:
+            fig.savefig(fh, format=fmt, dpi=110, metadata=_metadata(fmt))
+    except OutputError as exc:
+        raise PlotPathError(str(exc)) from None
+    except (OSError, RuntimeError, ValueError) as exc:
+        raise PlotPathError(f"cannot write the plot to {out}: {getattr(exc, 'strerror', None) or exc}") from None
+    finally:
+        plt.close(fig)
     return out
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 __all__ = ["add_parser", "run"]
 
 import argparse
+import io
 import json
 import signal
 import sys
@@ -12,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from dmdl.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK, EXIT_USAGE
+from dmdl.errors import plural
 
 HELP = """\
 Run a choreography: the script is checked first (nothing moves if it is invalid), compiled into
@@ -41,9 +43,15 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("script", type=Path, help="the .chor script")
     p.add_argument("--log", type=Path, metavar="PATH", help="write every sample to PATH (.csv or .jsonl)")
     p.add_argument("--json", action="store_true", help="print the run's summary as JSON on stdout")
-    p.add_argument("--plot", type=Path, metavar="PATH", help="draw states, input, modes and the phase portrait (PNG)")
+    p.add_argument("--plot", type=Path, metavar="PATH",
+                   help="draw states, input, modes and the phase portrait to PATH (.png, .svg, .pdf...; a name "
+                        "without a suffix gets .png, as with matplotlib); needs the plot extra, checked before the run")
+    p.add_argument("--force", action="store_true",
+                   help="let --log and --plot replace a file that is not a log or plot dmdl wrote (never a symlink)")
+    p.add_argument("--log-limit", type=_size, default=None, metavar="SIZE",
+                   help="stop logging (not the run) when the log reaches SIZE: 500M, 2G, 100k (default 1G)")
     p.add_argument("--until", type=float, metavar="SECONDS", help="stop after this much plant time")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulated measurement noise (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the simulated measurement noise (default 0)")
     p.add_argument("--noise", type=float, default=0.0, metavar="SIGMA",
                    help="standard deviation of simulated measurement noise on every state (default 0)")
     p.add_argument("--realtime", action="store_true", help="pace the run by the wall clock")
@@ -58,9 +66,36 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     return p
 
 
+def _seed(text: str) -> int:
+    """A noise seed: an integer 0 <= seed < 2**63 (numpy's generators take no negative seed)."""
+    try:
+        value = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"expected an integer from 0 to 2**63 - 1, got {text}")
+    return value
+
+
+_SIZES = {"": 1, "b": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
+
+
+def _size(text: str) -> int:
+    """A size: a number of bytes with an optional k, M, G or T suffix (powers of 1024)."""
+    t = text.strip().lower().removesuffix("ib").removesuffix("b") if text.strip().lower() != "b" else "1"
+    unit = t[-1:] if t[-1:] in _SIZES and not t[-1:].isdigit() else ""
+    try:
+        value = float(t[: len(t) - len(unit)]) * _SIZES[unit]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a size such as 500M, 2G or 100k, got {text!r}") from None
+    if not (value >= 1 and value < 2**62):
+        raise argparse.ArgumentTypeError(f"expected a size of at least 1 byte, got {text!r}")
+    return int(value)
+
+
 def _summary_text(res: Any, plan: Any) -> str:
     lines = [f"{res.status}: {plan.filename} on {res.plant} ({'rig' if res.link else 'simulated'}), "
-             f"{res.duration_s:.3f} s, {res.samples} samples, j = {len(res.transitions)}"]
+             f"{res.duration_s:.3f} s, {plural(res.samples, 'sample')}, j = {len(res.transitions)}"]
     for a in res.atoms:
         end = f"{a['end_s']:.3f}" if a["end_s"] is not None else "?"
         lines.append(f"  {a['name']:<16} {a['start_s']:8.3f} -> {end:>8} s   ended by {a['ended_by']}")
@@ -84,7 +119,21 @@ def _summary_text(res: Any, plan: Any) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dmdl.automaton.executor import Executor
+    """``dmdl run``; with ``--json`` stdout carries the one JSON summary and nothing else."""
+    if not args.json:
+        return _run(args, sys.stdout)
+    from dmdl.cli.check import stdout_to_stderr
+
+    summary = io.StringIO()
+    with stdout_to_stderr(True):  # what a native library prints (LAPACK) goes to stderr
+        code = _run(args, summary)
+    sys.stdout.write(summary.getvalue())
+    sys.stdout.flush()
+    return code
+
+
+def _run(args: argparse.Namespace, json_out: Any) -> int:
+    from dmdl.automaton.executor import Executor, RunResult
     from dmdl.automaton.history import History, Tee
     from dmdl.checker import ScriptFileError, check_file
     from dmdl.cli.display import make_observer
@@ -95,9 +144,20 @@ def run(args: argparse.Namespace) -> int:
     if args.until is not None and not args.until > 0:
         print("dmdl run: error: --until must be > 0 seconds", file=sys.stderr)
         return EXIT_USAGE
-    if args.noise < 0:
-        print("dmdl run: error: --noise must be >= 0", file=sys.stderr)
+    if not (args.noise >= 0 and args.noise < float("inf")):
+        print("dmdl run: error: --noise must be a finite number >= 0", file=sys.stderr)
         return EXIT_USAGE
+    plot_file = None
+    if args.plot is not None:
+        # before anything moves: matplotlib is there and the picture can be written (the file
+        # written is the one printed: `--plot run` writes run.png, as matplotlib's savefig does)
+        from dmdl.automaton.plot import plot_path
+
+        try:
+            plot_file = plot_path(args.plot, force=args.force)
+        except DmdlError as exc:
+            print(f"dmdl run: error: --plot: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     try:
         result = check_file(args.script)
     except ScriptFileError as exc:
@@ -124,7 +184,8 @@ def run(args: argparse.Namespace) -> int:
             backend.open()
         else:
             backend = SimBackend(plant, plan.rate_hz, u_max=plan.u_max, noise=args.noise, seed=args.seed)
-        log = open_log(args.log, list(plant.state_names), list(plant.input_names))
+        log = open_log(args.log, list(plant.state_names), list(plant.input_names), force=args.force,
+                       **({"max_bytes": args.log_limit} if args.log_limit else {}))
     except DmdlError as exc:
         print(f"dmdl run: error: {exc}", file=sys.stderr)
         if args.device and "backend" in locals():
@@ -133,10 +194,11 @@ def run(args: argparse.Namespace) -> int:
     stream = sys.stderr if args.json else sys.stdout
     display = make_observer(stream, list(plant.state_names), plan.nominal_duration(), plan.u_max,
                             link=getattr(backend, "link_stats", None) if args.device else None)
-    history = History() if args.plot else None
+    history = History() if plot_file is not None else None
     observer = Tee(display, history) if history else display
     # SIGTERM stops safely too, like Ctrl-C
     old = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    res: RunResult | None = None
     try:
         res = Executor(plan, backend, log=log, observer=observer, until=args.until,
                        continuous=args.continuous, realtime=args.realtime).run()
@@ -144,23 +206,35 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, old)
         close = getattr(display, "close", None)
         if close:
-            close()
+            close(res)  # the live display's last frame is the run's end (None: it did not end)
+    assert res is not None
     if not args.device:
         # which integrator simulated the run: "native" (compiled) or "python" (no C build, DMDL_NATIVE=0)
         res.extra["integrator"] = backend.integrator_kind
-    if args.plot and history is not None:
+    if log is not None:
+        res.extra["log"] = {"path": str(args.log), "rows": log.rows, "bytes": log.bytes_written,
+                            "truncated_at": log.truncated_at}
+    code = {"completed": EXIT_OK, "faulted": EXIT_FAULT, "aborted": EXIT_INTERRUPTED}[res.status]
+    if plot_file is not None and history is not None:
         try:
             from dmdl.automaton.plot import plot_run
 
-            plot_run(history, plan, args.plot, res)
+            plot_file = plot_run(history, plan, plot_file, res, force=args.force)
         except DmdlError as exc:
-            print(f"dmdl run: {exc}", file=sys.stderr)
+            print(f"dmdl run: error: {exc}", file=sys.stderr)
+            plot_file = None
+            if code == EXIT_OK:
+                code = EXIT_USAGE
     if args.json:
-        print(json.dumps(res.to_dict(), indent=2))
+        print(json.dumps(res.to_dict(), indent=2), file=json_out)
     else:
         print(_summary_text(res, plan), file=stream)
         if args.log:
             print(f"  log: {args.log}", file=stream)
-        if args.plot:
-            print(f"  plot: {args.plot}", file=stream)
-    return {"completed": EXIT_OK, "faulted": EXIT_FAULT, "aborted": EXIT_INTERRUPTED}[res.status]
+        if plot_file is not None:
+            print(f"  plot: {plot_file}", file=stream)
+    if log is not None and log.truncated_at is not None:
+        print(f"dmdl run: warning: the log {args.log} reached its limit of {log.max_bytes:,} bytes at "
+              f"t = {log.truncated_at:.3f} s; the rest of the run was not logged (--log-limit SIZE to change it)",
+              file=sys.stderr)
+    return code

@@ -2,11 +2,17 @@
 
 Every row is flushed as it is written, so a run killed at any point (even by SIGKILL) leaves
 a log that parses, with every sample before the kill.
+
+A log has a size limit (:data:`DEFAULT_MAX_BYTES`, 1 GiB: about 24 hours of a 60 Hz run in
+CSV); when the next record would pass it, logging stops there, the run goes on, and
+:attr:`RunLog.truncated_at` says at which time (a JSON-lines log ends with a ``"truncated"``
+record saying so).  A write that fails (a full disk) raises :class:`LogError`: the run then
+faults and stops the plant safely, and the log keeps every row written before.
 """
 
 from __future__ import annotations
 
-__all__ = ["RunLog", "open_log"]
+__all__ = ["RunLog", "open_log", "LogError", "DEFAULT_MAX_BYTES"]
 
 import csv
 import json
@@ -16,10 +22,26 @@ from pathlib import Path
 from typing import IO, Any
 
 from dmdl.errors import DmdlError
+from dmdl.io.outputs import open_output
 
 
 class LogError(DmdlError, OSError):
     """The log file cannot be written."""
+
+
+DEFAULT_MAX_BYTES = 1 << 30
+"""The default size limit of a log (1 GiB)."""
+
+
+class _Counting:
+    """A text stream that counts the characters written (the csv module writes through it)."""
+
+    def __init__(self, fh: IO[str]) -> None:
+        self.fh, self.count = fh, 0
+
+    def write(self, text: str) -> int:
+        self.count += len(text)
+        return self.fh.write(text)
 
 
 def _num(v: float) -> float | None:
@@ -27,49 +49,100 @@ def _num(v: float) -> float | None:
 
 
 class RunLog:
-    """Writes ``t,j,mode,atom,u,<states>`` rows (``u1,u2,...`` for several inputs)."""
+    """Writes ``t,j,mode,atom,u,<states>`` rows (``u1,u2,...`` for several inputs).
 
-    def __init__(self, path: str | os.PathLike, state_names: list[str], input_names: list[str]):
+    ``max_bytes`` is the size limit (characters, which are bytes: the log is ASCII but for
+    mode names); ``truncated_at`` is the run time at which it was reached, or None.
+    """
+
+    def __init__(self, path: str | os.PathLike, state_names: list[str], input_names: list[str],
+                 *, max_bytes: int = DEFAULT_MAX_BYTES, force: bool = False):
         self.path = Path(path)
+        if not max_bytes > 0:
+            raise LogError(f"log {self.path}: the size limit must be positive, got {max_bytes!r}")
+        self.max_bytes = int(max_bytes)
+        self.truncated_at: float | None = None
         suffix = self.path.suffix.lower()
         if suffix not in (".csv", ".jsonl"):
             raise LogError(f"log {self.path}: expected a .csv or .jsonl file name, got {suffix or 'no suffix'!r}")
         self.kind = suffix[1:]
         self.u_cols = ["u"] if len(input_names) == 1 else [f"u{i + 1}" for i in range(len(input_names))]
         self.state_names = list(state_names)
-        try:
-            self._fh: IO[str] = open(self.path, "w", newline="", encoding="utf-8", buffering=1)
-        except OSError as exc:
-            raise LogError(f"cannot write log {self.path}: {exc.strerror}") from None
+        # no overwriting a file that is not a dmdl log, no writing through a symlink (outputs.py)
+        self._fh: IO[str] = open_output(self.path, "log", force=force)
+        self._out = _Counting(self._fh)
         self.rows = 0
+        self._t_last = 0.0
         if self.kind == "csv":
-            self._csv = csv.writer(self._fh)
-            self._csv.writerow(["t", "j", "mode", "atom", *self.u_cols, *self.state_names])
+            self._csv = csv.writer(self._out)  # type: ignore[arg-type]  # any object with write()
+            self._write(lambda: self._csv.writerow(["t", "j", "mode", "atom", *self.u_cols, *self.state_names]))
+
+    @property
+    def bytes_written(self) -> int:
+        return self._out.count
+
+    def _write(self, emit: Any) -> None:
+        try:
+            emit()
             self._fh.flush()
+        except OSError as exc:
+            raise LogError(
+                f"cannot write log {self.path} after {self.rows} rows ({exc.strerror or exc}); "
+                "the rows before are kept"
+            ) from None
+
+    def _room(self, t: float, size: int) -> bool:
+        """True if a record of ``size`` characters fits; at the limit, stop logging (once)."""
+        if self.truncated_at is not None:
+            return False
+        if self._out.count + size <= self.max_bytes:
+            return True
+        self.truncated_at = t
+        if self.kind == "jsonl":
+            note = {"type": "truncated", "t": round(t, 9), "max_bytes": self.max_bytes, "rows": self.rows}
+            self._write(lambda: self._out.write(json.dumps(note) + "\n"))
+        return False
 
     def row(self, t: float, j: int, mode: str, atom: str, u: Any, x: Any) -> None:
+        self._t_last = t
+        if self.truncated_at is not None:
+            return
         if self.kind == "csv":
-            self._csv.writerow(
-                [f"{t:.6f}", j, mode, atom, *(f"{float(v):.9g}" for v in u), *(f"{float(v):.12g}" for v in x)]
-            )
+            fields = [f"{t:.6f}", j, mode, atom, *(f"{float(v):.9g}" for v in u), *(f"{float(v):.12g}" for v in x)]
+            size = sum(len(str(f)) + 1 for f in fields) + 1  # commas and CRLF; quoting is rare
+            if not self._room(t, size):
+                return
+            self._write(lambda: self._csv.writerow(fields))
         else:
             rec = {"type": "sample", "t": round(t, 9), "j": j, "mode": mode, "atom": atom}
             rec.update({c: _num(float(v)) for c, v in zip(self.u_cols, u)})
             rec.update({n: _num(float(v)) for n, v in zip(self.state_names, x)})
-            self._fh.write(json.dumps(rec) + "\n")
-        self._fh.flush()
+            line = json.dumps(rec) + "\n"
+            if not self._room(t, len(line) + 200):  # leave room for the "truncated" record
+                return
+            self._write(lambda: self._out.write(line))
         self.rows += 1
 
     def transition(self, record: dict[str, Any]) -> None:
-        if self.kind == "jsonl":
-            self._fh.write(json.dumps({"type": "transition", **record}) + "\n")
-            self._fh.flush()
+        if self.kind == "jsonl" and self.truncated_at is None:
+            line = json.dumps({"type": "transition", **record}) + "\n"
+            if self._room(float(record.get("t", self._t_last)), len(line) + 200):
+                self._write(lambda: self._out.write(line))
 
     def close(self) -> None:
+        """Flush and close; never raises (it runs while a fault unwinds: a full disk must not
+        turn a clean fault into a crash)."""
         if not self._fh.closed:
-            self._fh.flush()
-            self._fh.close()
+            try:
+                self._fh.flush()
+            except OSError:
+                pass
+            try:
+                self._fh.close()
+            except OSError:
+                pass
 
 
-def open_log(path: str | os.PathLike | None, state_names: list[str], input_names: list[str]) -> RunLog | None:
-    return None if path is None else RunLog(path, state_names, input_names)
+def open_log(path: str | os.PathLike | None, state_names: list[str], input_names: list[str],
+             *, max_bytes: int = DEFAULT_MAX_BYTES, force: bool = False) -> RunLog | None:
+    return None if path is None else RunLog(path, state_names, input_names, max_bytes=max_bytes, force=force)

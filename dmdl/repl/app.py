@@ -39,6 +39,49 @@ def history_path() -> Path:
     return root / "dmdl" / "repl_history"
 
 
+HISTORY_KEEP = 1000
+"""Entries of the REPL history kept across sessions (older ones are dropped at start)."""
+
+HISTORY_MAX_BYTES = 1 << 20
+"""The history file is trimmed to at most this size at start (an entry may be a long paste)."""
+
+
+def trim_history(path: Path, keep: int = HISTORY_KEEP, max_bytes: int = HISTORY_MAX_BYTES) -> None:
+    """Keep the last ``keep`` entries of a prompt_toolkit history file, within ``max_bytes``.
+
+    The file is a sequence of entries, each a ``# timestamp`` line followed by ``+text`` lines;
+    it is rewritten (atomically: a temporary file, then a rename) only when it is over a limit.
+    """
+    try:
+        size = path.stat().st_size
+        if size == 0:
+            return
+        with open(path, "rb") as f:
+            if size > 8 * max_bytes:
+                f.seek(size - 8 * max_bytes)  # a file grown far beyond the limit: read its tail only
+            data = f.read()
+    except OSError:
+        return
+    lines = data.split(b"\n")
+    starts = [i for i, ln in enumerate(lines) if ln.startswith(b"# ")]
+    if len(starts) <= keep and size <= max_bytes:
+        return
+    entries = [b"\n".join(lines[a:b]).strip(b"\n") for a, b in zip(starts, starts[1:] + [len(lines)])]
+    kept: list[bytes] = []
+    total = 0
+    for e in reversed(entries[-keep:]):
+        if total + len(e) + 2 > max_bytes:
+            break
+        kept.append(e)
+        total += len(e) + 2
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_bytes(b"".join(b"\n" + e + b"\n" for e in reversed(kept)))
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
 def sequence_point(session: LiveSession, before: str) -> str | None:
     """Where the sequence typed so far (``before``, up to the item being typed) ends: the point
     the next item must start at.  None when an item is unknown or ends nowhere."""
@@ -161,6 +204,7 @@ def run_terminal(shell: Shell, *, json_mode: bool = False, out: IO[str] | None =
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.touch(exist_ok=True)
+        trim_history(path)  # bounded across sessions
         hist = FileHistory(str(path))
     except OSError as exc:
         print(f"dmdl repl: history not kept ({path}: {exc.strerror})", file=sys.stderr)

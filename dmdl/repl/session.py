@@ -46,7 +46,7 @@ from dmdl.automaton.history import History, Tee
 from dmdl.automaton.plan import AtomPlan, Plan
 from dmdl.checker import check_fragment
 from dmdl.checker.check import DECLARATION_KEYWORDS
-from dmdl.errors import DmdlError, PlantFault
+from dmdl.errors import DmdlError, PlantFault, plural
 from dmdl.io.log import RunLog, open_log
 from dmdl.parser import ast
 from dmdl.plants.sim import Backend, SimBackend
@@ -492,9 +492,12 @@ class LiveSession:
             return f"(nothing running: {w.atom} keeps holding {w.point}; :stop for a safe stop, Ctrl-D to quit)"
         return f"(nothing running: {w.describe()}; Ctrl-D to quit)"
 
-    def log_to(self, path: str | Path | None) -> str:
-        """Log every sample from now to ``path`` (.csv or .jsonl); None stops logging."""
-        new = None if path is None else open_log(path, list(self.plant.state_names), list(self.plant.input_names))
+    def log_to(self, path: str | Path | None, *, force: bool = False) -> str:
+        """Log every sample from now to ``path`` (.csv or .jsonl); None stops logging.
+
+        ``force`` lets it replace a file that is not a log dmdl wrote (:mod:`dmdl.io.outputs`)."""
+        new = None if path is None else open_log(path, list(self.plant.state_names), list(self.plant.input_names),
+                                                 force=force)
 
         def swap() -> RunLog | None:
             old, self.log = self.log, new
@@ -505,15 +508,20 @@ class LiveSession:
         if old is not None:
             old.close()
         if new is None:
-            return f"logging stopped ({old.rows} rows in {old.path})" if old is not None else "not logging"
+            return f"logging stopped ({plural(old.rows, 'row')} in {old.path})" if old is not None else "not logging"
         return f"logging every sample to {new.path}"
 
-    def plot(self, path: str | Path) -> Path:
-        """Draw the history so far (states, input, modes, phase portrait) to ``path``."""
-        from dmdl.automaton.plot import plot_run
+    def plot(self, path: str | Path, *, force: bool = False) -> Path:
+        """Draw the history so far (states, input, modes, phase portrait) to ``path``; returns
+        the file written (``path`` checked first, and ``.png`` appended to a name without a
+        suffix, as for ``dmdl run --plot``: see :func:`dmdl.automaton.plot.plot_path`)."""
+        from dmdl.automaton.plot import plot_path, plot_run
+
+        path = plot_path(path, force=force)
 
         def copy() -> tuple[History, Plan]:
             h, src = History(), self.history
+            src.flush()
             h.t, h.x, h.u, h.mode, h.atom = list(src.t), list(src.x), list(src.u), list(src.mode), list(src.atom)
             h.transitions = list(src.transitions)
             return h, replace(self.ex.plan, atoms=list(self.ex.plan.atoms))
@@ -521,7 +529,7 @@ class LiveSession:
         h, plan = self._call(copy)
         if not h.t:
             raise SessionError("nothing to plot yet: no sample has been taken")
-        return plot_run(h, plan, path)
+        return plot_run(h, plan, path, force=force)
 
     def perturb(self, dx: NDArray) -> None:
         """Kick the simulated plant's state by ``dx`` (tests and demonstrations of a fault)."""
@@ -811,11 +819,24 @@ def open_session(path: str | Path, *, device: str | None = None, baud: int = 115
     name = str(path)
     if text is None:
         try:
-            text = Path(path).read_text(encoding="utf-8")
+            data = Path(path).read_bytes()
         except IsADirectoryError:
             raise ScriptFileError(f"cannot read {name}: it is a directory") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ScriptFileError(f"cannot read {name}: {getattr(exc, 'strerror', None) or exc}") from None
+        except OSError as exc:
+            raise ScriptFileError(f"cannot read {name}: {exc.strerror or exc}") from None
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError:
+            # read but not text: rejected with the parser's one located diagnostic (not-utf8 or
+            # binary-file), as `dmdl check` and `dmdl run` reject it (exit 1)
+            from dmdl.parser import parse
+            from dmdl.parser.diagnostics import ScriptErrors
+
+            try:
+                parse(data, name)
+            except ScriptErrors as exc:
+                raise SessionError(exc.render()) from None
+            raise SessionError(f"{name}: the file is not valid UTF-8") from None  # pragma: no cover
     plan, note = initial_plan(text, name)
     if device:
         from dmdl.io.rig import RigBackend, parse_offsets

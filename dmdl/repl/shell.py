@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dmdl.errors import DmdlError
+from dmdl.errors import DmdlError, plural
 from dmdl.repl.session import LiveSession, SessionError
 
 #: command -> (argument, what it does); the completer and :help read this table
@@ -22,8 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ":state": ("", "the measured state, the input, the mode, timing (and the link, on a rig)"),
     ":atoms": ("", "the atoms and choreographies that can start where the next fragment starts"),
     ":stop": ("", "safe stop: end the running atom, the queue and the idle hold (u = 0 / DISARM)"),
-    ":log": ("PATH | off", "log every sample from now to PATH (.csv or .jsonl); `:log off` stops"),
-    ":plot": ("PATH", "draw the history so far to PATH (.png, .svg or .pdf)"),
+    ":log": ("PATH [--force] | off", "log every sample from now to PATH (.csv or .jsonl); `:log off` stops"),
+    ":plot": ("PATH [--force]", "draw the history so far to PATH (.png, .svg or .pdf; no suffix: .png)"),
     ":help": ("", "this list"),
     ":quit": ("", "safe stop and leave (also Ctrl-D, or the end of the input)"),
 }
@@ -113,10 +113,15 @@ class Shell:
             return True, f"from {w.point}:\n" + "\n".join("  " + e.describe() for e in here)
         if name == ":stop":
             return True, s.stop()
+        # --force: replace a file that is not a log/plot dmdl wrote (dmdl.io.outputs; never a symlink)
+        force = arg.endswith(" --force") or arg == "--force"
+        arg = arg.removesuffix("--force").strip() if force else arg
+        if name in (":log", ":plot") and not arg:
+            return False, f"{name} needs a file name, e.g. {name} session.{'csv' if name == ':log' else 'png'}"
         if name == ":log":
-            return True, s.log_to(None if arg == "off" else Path(arg))
+            return True, s.log_to(None if arg == "off" else Path(arg), force=force)
         if name == ":plot":
-            path = s.plot(Path(arg))
+            path = s.plot(Path(arg), force=force)
             return True, f"plot: {path}"
         if name == ":help":
             cmds = "\n".join(f"  {c + ' ' + a if a else c:<18} {d}" for c, (a, d) in COMMANDS.items())
@@ -128,13 +133,13 @@ class Shell:
 
 
 def _format_state(d: dict[str, Any]) -> str:
-    lines = [f"t = {d['t']:.3f} s, j = {d['j']}, mode {d['mode']}, {d['samples']} samples",
+    lines = [f"t = {d['t']:.3f} s, j = {d['j']}, mode {d['mode']}, {plural(d['samples'], 'sample')}",
              "  x: " + ", ".join(f"{k} = {v:+.4f}" for k, v in d["x"].items()),
              "  u: " + ", ".join(f"{k} = {v:+.4f}" for k, v in d["u"].items())]
     if "timing" in d:
         tm = d["timing"]
-        lines.append(f"  timing: {tm['rate_hz']:g} Hz, {tm['late_samples']} samples late by more than a period, "
-                     f"worst {tm['max_late_ms']:.1f} ms, {tm['resyncs']} re-synchronisations")
+        lines.append(f"  timing: {tm['rate_hz']:g} Hz, {plural(tm['late_samples'], 'sample')} late by more than a period, "
+                     f"worst {tm['max_late_ms']:.1f} ms, {plural(tm['resyncs'], 're-synchronisation')}")
     if "link" in d:
         lk = d["link"]
         lat = lk.get("latency_ms") or {}
