@@ -637,7 +637,9 @@ def run_commands(case: Case) -> None:
         try:
             return _run_commands_once(case)
         except AssertionError as exc:
-            if attempt == RIG_ATTEMPTS or not re.search(r"^\$ dmdl (run|repl) .*--device .*\nexit 3\n", str(exc), re.M):
+            # (pytest's assertion rewriting indents the message's continuation lines)
+            if attempt == RIG_ATTEMPTS or not re.search(r"^\s*\$ dmdl (run|repl) .*--device .*\n\s*exit 3\n", str(exc),
+                                                        re.M):
                 raise
             # A rig run is in real time, and not repeatable: a loaded machine trips a watchdog
             # (the host's: 3 sample periods; the board's: 100 ms), and the swing-up's timing

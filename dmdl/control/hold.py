@@ -7,6 +7,12 @@ to the stationary point ``x_v`` of Thm 4.1.1 without saturating (Thm 4.1.2).  Fo
 hyper-cylinder region (rank ``A = n - 1``, e.g. the arm angle of the pendulums) this means the
 arm comes to rest where the swing-up left it rather than being pulled back to 0, as the thesis
 intends ("content ... as long as it drives the system to any stationary point").
+
+Angles are compared modulo 2 pi once, when the mode starts: the point's angle coordinates are
+moved to the turn nearest the entry state, and from then on the error is the plain difference
+from that copy of the point.  Wrapping at every sample would make the law jump by ``k_i 2 pi``
+whenever an error passed +-pi, which on a rig sent the arm, whose rest position is free, on to
+the next turn and the next, until it left the board's range.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ if TYPE_CHECKING:
 
 
 class HoldController(Controller):
-    """``u = u_eq - k (x - x*) + v`` with angle errors wrapped; ``v`` picked at reset from ``region``.
+    """``u = u_eq - k (x - x*) + v``, ``x*`` on the entry state's turn; ``v`` picked at reset from ``region``.
 
     Parameters
     ----------
@@ -50,6 +56,7 @@ class HoldController(Controller):
         self.v = np.zeros(k.shape[0])
         self._bias = self.u_eq + self.v
         self._bias0 = float(self._bias[0])
+        self._center: NDArray | None = None  # the point on the entry state's turn (set at reset)
         # one input and the compiled kernel: the law is one call (see __call__)
         self._fast = None
         if base.kernels is not None and k.shape[0] == 1:
@@ -63,6 +70,15 @@ class HoldController(Controller):
         self._choose_v(x)
         self._bias = self.u_eq + self.v  # the law's constant part, fixed for the mode
         self._bias0 = float(self._bias[0])
+        # the point's copy on the entry state's turn; no wrapping until the next reset
+        center = self.point.copy()
+        xs = np.asarray(x, dtype=float)
+        for i in self._angle_index:
+            if np.isfinite(xs[i]):
+                center[i] += 2.0 * np.pi * np.round((xs[i] - self.point[i]) / (2.0 * np.pi))
+        self._center = center
+        if self._fast is not None:
+            self._fast = (np.ascontiguousarray(center), np.zeros(center.shape, np.uint8), self._fast[2])
 
     def _choose_v(self, x: NDArray) -> None:
         self.v = np.zeros(self.n_inputs)
@@ -95,4 +111,6 @@ class HoldController(Controller):
         return super().__call__(t, x)
 
     def _u(self, t: float, x: NDArray) -> NDArray:
-        return self._bias - self.k.dot(self._dx(x))
+        center = self._center
+        dx = self._dx(x) if center is None else x - center  # before any reset: wrapped
+        return self._bias - self.k.dot(dx)
