@@ -3,7 +3,7 @@
 Every row is flushed as it is written, so a run killed at any point (even by SIGKILL) leaves
 a log that parses, with every sample before the kill.
 
-A log has a size limit (:data:`DEFAULT_MAX_BYTES`, 1 GiB: about 24 hours of a 60 Hz run in
+A log has a size limit (:data:`DEFAULT_MAX_BYTES`, 1 GiB: about 40 hours of a 60 Hz run in
 CSV); when the next record would pass it, logging stops there, the run goes on, and
 :attr:`RunLog.truncated_at` says at which time (a JSON-lines log ends with a ``"truncated"``
 record saying so).  A write that fails (a full disk) raises :class:`LogError`: the run then
