@@ -597,6 +597,10 @@ class _Checker:
                 T = self.convert(t.duration, Value.as_time)
                 if T is None:
                     return None
+                if not T > 0:
+                    # `after 0 s` fires at once and `after -2 s` before the atom began
+                    self.error("bad-duration", f"a duration must be > 0, got {T:g} s", t.duration.span)
+                    return None
                 return lambda: G.after(T)
             if isinstance(t, ast.Compare):
                 lf, rf = compile_expr(t.left, names), compile_expr(t.right, names)
