@@ -7,6 +7,7 @@ __all__ = ["add_parser", "run"]
 import argparse
 import io
 import json
+import re
 import signal
 import sys
 from pathlib import Path
@@ -77,17 +78,16 @@ def _seed(text: str) -> int:
     return value
 
 
-_SIZES = {"": 1, "b": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
+_SIZE = re.compile(r"\s*([0-9.]+(?:e[+-]?[0-9]+)?)\s*([kmgt]?)(?:i?b)?\s*", re.I)
+_SCALE = {"": 1, "k": 1 << 10, "m": 1 << 20, "g": 1 << 30, "t": 1 << 40}
 
 
 def _size(text: str) -> int:
     """A size: a number of bytes with an optional k, M, G or T suffix (powers of 1024)."""
-    t = text.strip().lower().removesuffix("ib").removesuffix("b") if text.strip().lower() != "b" else "1"
-    unit = t[-1:] if t[-1:] in _SIZES and not t[-1:].isdigit() else ""
-    try:
-        value = float(t[: len(t) - len(unit)]) * _SIZES[unit]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a size such as 500M, 2G or 100k, got {text!r}") from None
+    m = _SIZE.fullmatch(text)
+    if m is None:
+        raise argparse.ArgumentTypeError(f"expected a size such as 500M, 2G or 100k, got {text!r}")
+    value = float(m.group(1)) * _SCALE[m.group(2).lower()]
     if not (value >= 1 and value < 2**62):
         raise argparse.ArgumentTypeError(f"expected a size of at least 1 byte, got {text!r}")
     return int(value)
