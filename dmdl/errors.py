@@ -27,15 +27,33 @@ from collections.abc import Iterable
 
 
 class DmdlError(Exception):
-    """Root of every dmdl error."""
+    """Root of every dmdl error.
+
+    ``code`` is the stable diagnostic code the checker reports for it (``bad-parameter``,
+    ``not-stabilisable``...; docs/language.md lists them) and ``param`` the controller or plant
+    parameter at fault, when there is one.  Both are keyword-only, so that a subclass keeps the
+    built-in's signature; the checker uses them instead of reading the message.
+    """
+
+    #: the default diagnostic code of the class (a subclass sets its own)
+    default_code = "error"
+
+    def __init__(self, *args: object, code: str | None = None, param: str | None = None) -> None:
+        super().__init__(*args)
+        self.code = code or self.default_code
+        self.param = param
 
 
 class ParameterError(DmdlError, ValueError):
     """A parameter is missing, non-finite, out of range or of the wrong kind."""
 
+    default_code = "bad-parameter"
+
 
 class ShapeError(DmdlError, ValueError):
     """An array has the wrong shape."""
+
+    default_code = "wrong-shape"
 
 
 class UnknownNameError(DmdlError, ValueError):
@@ -47,6 +65,8 @@ class UnknownNameError(DmdlError, ValueError):
     name : the name that came
     valid : the names that would have been accepted
     """
+
+    default_code = "unknown-name"
 
     def __init__(self, kind: str, name: str, valid: Iterable[str]):
         self.kind = kind
@@ -63,6 +83,8 @@ class UnknownNameError(DmdlError, ValueError):
 
 class ControlDesignError(DmdlError, ValueError):
     """A design that cannot be carried out: a pair that is not stabilisable, an empty region..."""
+
+    default_code = "design-failed"
 
 
 class ScriptError(DmdlError, ValueError):
