@@ -554,3 +554,18 @@ def test_without_the_extension_everything_runs_on_python():
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["False", "python"]
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_a_state_decaying_to_rest_never_makes_the_error_norm_0_over_0(native):
+    """A hold at a stable point decays the state towards 0 until every error term of the
+    embedded pair is subnormal and ``(e5 + 0.01 e3) n`` underflows to 0: the norm must then
+    be 0 (scipy takes the denominator as 1), not 0/0. Before the fix, a pendulum held at down
+    from x = 0.1 faulted "error not finite" at t = 446 s on both paths."""
+    p = load("pendulum")
+    k = np.array([2.0, 1.5])  # u = -k x: a stable hold at down
+    s = SimBackend(p, 20.0, native=native)
+    _, x = s.start(np.array([0.1, 0.0]))
+    for _ in range(20 * 600):  # 600 s of simulated time
+        _, x = s.step(np.array([-float(k @ x)]))
+    assert np.all(np.isfinite(x)) and np.max(np.abs(x)) < 1e-100

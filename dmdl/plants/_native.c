@@ -517,11 +517,10 @@ integrate(Integrator *self, double t0, double t1, const double *y0, const double
             e5 += a5 * a5;
             e3 += a3 * a3;
         }
-        double err;
-        if (e5 == 0.0 && e3 == 0.0)
-            err = 0.0;
-        else
-            err = fabs(h) * e5 / sqrt((e5 + 0.01 * e3) * n);
+        /* as scipy: a denominator that underflows to 0 (a state decaying to rest makes every
+           error term subnormal) is taken as 1, never 0/0 */
+        double denom = (e5 + 0.01 * e3) * n;
+        double err = fabs(h) * e5 / sqrt(denom > 0.0 ? denom : 1.0);
         if (!isfinite(err)) {
             self->fault_t = t;
             return STATUS_ERROR_NOT_FINITE;

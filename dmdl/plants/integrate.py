@@ -42,6 +42,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Generic, TypeVar
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.integrate import DOP853
@@ -246,10 +248,10 @@ class SampleIntegrator:
             err5 = (_E5 @ K) / scale
             err3 = (_E3 @ K) / scale
             e5, e3 = float(err5 @ err5), float(err3 @ err3)
-            if e5 == 0.0 and e3 == 0.0:
-                err = 0.0
-            else:
-                err = abs(h) * e5 / np.sqrt((e5 + 0.01 * e3) * n)
+            # as scipy: a denominator that underflows to 0 (every error term subnormal, a state
+            # decaying to rest) is taken as 1, never 0/0
+            denom = (e5 + 0.01 * e3) * n
+            err = abs(h) * e5 / math.sqrt(denom if denom > 0.0 else 1.0)
             if not np.isfinite(err):
                 raise _error_not_finite(t)
             if err <= 1.0:
