@@ -3,7 +3,8 @@
 Left: states and input against time, the modes as coloured bands, transitions as dashed
 lines, the input bound as dotted lines.  Right: the phase portrait of the pendulum link with
 the region of attraction of each hold drawn as the slice of ``L`` (Thm 4.1.2) through the
-hold's point in that link's plane.
+hold's point in that link's plane; for a certified region (:mod:`dmdl.control.certify`) the
+certified set solid and the ``L`` of the linearisation it lies in dashed.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 from dmdl import __version__
 from dmdl.automaton.history import History
 from dmdl.automaton.plan import Plan
+from dmdl.control.certify import CertifiedRegion
 from dmdl.errors import DmdlError
 from dmdl.io.outputs import MARK, OutputError, check_output, open_output
 
@@ -171,7 +173,9 @@ def plot_run(history: History, plan: Plan, path: str | Path, result: Any = None,
         _draw_regions(ph, plan, i, j, shown, x[:, j])
         ph.set_xlabel(f"{plant.state_names[i]} (rad)" if is_angle else plant.state_names[i])
         ph.set_ylabel(plant.state_names[j])
-        ph.set_title("link phase portrait; grey: each hold's region L (slice)", fontsize=9)
+        certified = any(isinstance(a.region, CertifiedRegion) for a in plan.atoms)
+        ph.set_title("link phase portrait; grey: each hold's certified region (solid) inside L (dashed), slices"
+                     if certified else "link phase portrait; grey: each hold's region L (slice)", fontsize=9)
         ph.legend(fontsize=8, loc="lower right")
         ph.grid(alpha=0.3)
     fmt = out.suffix[1:].lower()
@@ -204,9 +208,24 @@ def _draw_regions(ax: Any, plan: Plan, i: int, j: int, ang: np.ndarray, vel: np.
             marg = np.asarray(atom.region.margin(pts), dtype=float).reshape(A.shape)
         except Exception:  # a region that cannot be sliced is simply not drawn
             continue
+        # a certified region (dmdl.control.certify): draw it solid and the linear L it lies in dashed
+        linear = atom.region.linear if isinstance(atom.region, CertifiedRegion) else None
+        if linear is not None:
+            try:
+                lmarg = np.asarray(linear.margin(pts), dtype=float).reshape(A.shape)
+            except Exception:  # noqa: BLE001 - as above: what cannot be sliced is not drawn
+                lmarg = None
+            if lmarg is not None and np.any(lmarg >= 0):
+                ax.contour(A, V, lmarg, levels=[0], colors=["0.45"], linewidths=0.9, linestyles="--")
+                # labelled at the slice's highest point, clear of the certified region's label
+                k = np.unravel_index(np.argmax(np.where(lmarg >= 0, V, -np.inf)), lmarg.shape)
+                ax.annotate(f"L (linearisation) of {atom.name}", (A[k], V[k]), fontsize=7, color="0.35",
+                            xytext=(0, 3), textcoords="offset points", ha="center")
         if np.any(marg >= 0):
             # grey, so that the regions never share a colour with a mode's trajectory
             ax.contourf(A, V, marg, levels=[0, np.inf], colors=["0.6"], alpha=0.25)
-            ax.contour(A, V, marg, levels=[0], colors=["0.35"], linewidths=1.0, linestyles="--")
+            ax.contour(A, V, marg, levels=[0], colors=["0.35"], linewidths=1.0,
+                       linestyles="-" if linear is not None else "--")
             k = np.unravel_index(np.argmax(marg), marg.shape)
-            ax.annotate(f"L({atom.name})", (A[k], V[k]), fontsize=8, color="0.25")
+            label = f"certified({atom.name})" if linear is not None else f"L({atom.name})"
+            ax.annotate(label, (A[k], V[k]), fontsize=8, color="0.25")

@@ -26,6 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from dmdl.control import base
 from dmdl.control.base import Controller, wrapped_error
+from dmdl.control.certify import CertifiedRegion
 
 if TYPE_CHECKING:
     from dmdl.control.roa import Region
@@ -40,11 +41,12 @@ class HoldController(Controller):
     point : (n,) the held point ``x*`` in plant coordinates
     u_eq : (m,) the feed-forward input that makes ``x*`` stationary (0 at an equilibrium)
     angles : (n,) mask of the coordinates compared modulo 2 pi
-    region : the region of attraction (a :class:`~dmdl.control.roa.Region`), or None for ``v = 0``
+    region : the region of attraction (a :class:`~dmdl.control.roa.Region`, or the certified
+        :class:`~dmdl.control.certify.CertifiedRegion` inside it), or None for ``v = 0``
     """
 
     def __init__(self, k: ArrayLike, point: ArrayLike, *, u_eq: ArrayLike | float = 0.0,
-                 angles: ArrayLike | None = None, region: Region | None = None) -> None:
+                 angles: ArrayLike | None = None, region: Region | CertifiedRegion | None = None) -> None:
         k = np.atleast_2d(np.asarray(k, dtype=float))
         super().__init__(k.shape[0])
         self.k = k
@@ -57,6 +59,7 @@ class HoldController(Controller):
         self._bias = self.u_eq + self.v
         self._bias0 = float(self._bias[0])
         self._center: NDArray | None = None  # the point on the entry state's turn (set at reset)
+        self._caught = True  # in the certified region when the law was chosen (see _reset)
         # one input and the compiled kernel: the law is one call (see __call__)
         self._fast = None
         if base.kernels is not None and k.shape[0] == 1:
@@ -67,6 +70,10 @@ class HoldController(Controller):
         return wrapped_error(x, self.point, self._angle_index)
 
     def _reset(self, x: NDArray) -> None:
+        # caught: the state is in the certified region, where the law chosen now is the one the
+        # certificate covers (an ellipsoid around the rest point picked here is invariant)
+        r = self.region
+        self._caught = not isinstance(r, CertifiedRegion) or r.empty or bool(r.contains(x))
         self._choose_v(x)
         self._bias = self.u_eq + self.v  # the law's constant part, fixed for the mode
         self._bias0 = float(self._bias[0])
@@ -83,6 +90,14 @@ class HoldController(Controller):
     def _choose_v(self, x: NDArray) -> None:
         self.v = np.zeros(self.n_inputs)
         r = self.region
+        if isinstance(r, CertifiedRegion):
+            if not r.empty and bool(r.contains(x)):
+                # the certified law (dmdl.control.certify): v = 0 around the point, or the rest
+                # point along Ker A that the quotient certificate covers
+                if self.n_inputs == 1:
+                    self.v[0] = float(r.best_v(x))
+                return
+            r = r.linear  # outside the certified set: the linear region's choice, as before
         if r is None or self.n_inputs != 1 or not bool(r.contains(x)):
             return
         st = r.stationary
@@ -100,10 +115,20 @@ class HoldController(Controller):
     def _in_origin_ellipsoid(self, x: NDArray) -> bool:
         r = self.region
         assert r is not None  # called by _choose_v, with a region
+        if isinstance(r, CertifiedRegion):
+            r = r.linear
         dx = self._dx(np.array(x, dtype=float))
         return float(dx @ r.K @ dx) <= float(r.alpha0)
 
     def __call__(self, t: float, x: ArrayLike) -> NDArray[np.float64]:
+        if not self._caught:
+            # entered outside the certified region (on the linear region's law): at the first
+            # sample inside it, start again there, so that from then on the certified law runs
+            xs = np.asarray(x, dtype=float)
+            r = self.region
+            assert isinstance(r, CertifiedRegion)
+            if r.guard_margin(np.ascontiguousarray(xs)) >= 0.0:
+                self._reset(xs)
         fast = self._fast
         if fast is not None and type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous:
             # the executor's hot path: one compiled call, the law does not depend on t
