@@ -77,7 +77,7 @@ def _symmetric(name: str, M: FloatArray, tol: float) -> FloatArray:
     asym = float(np.max(np.abs(M - M.T)))
     if asym > tol * scale:
         raise ParameterError(
-            f"{name}: expected a symmetric matrix, got one with |{name} - {name}'| = {asym:.3g}"
+            f"{name}: expected a symmetric matrix, got one with |{name} - {name}'| = {asym:.3g}", param=name
         )
     return 0.5 * (M + M.T)
 
@@ -89,11 +89,11 @@ def _weight(name: str, M: FloatArray, tol: float, *, strict: bool) -> FloatArray
     scale = max(1.0, float(np.max(np.abs(lam))))
     if strict and lam[0] <= tol * scale:
         raise ParameterError(
-            f"{name}: expected a positive definite matrix, got smallest eigenvalue {lam[0]:.6g}"
+            f"{name}: expected a positive definite matrix, got smallest eigenvalue {lam[0]:.6g}", param=name
         )
     if not strict and lam[0] < -tol * scale:
         raise ParameterError(
-            f"{name}: expected a positive semidefinite matrix, got smallest eigenvalue {lam[0]:.6g}"
+            f"{name}: expected a positive semidefinite matrix, got smallest eigenvalue {lam[0]:.6g}", param=name
         )
     return M
 
@@ -156,7 +156,8 @@ def _check_design(A: FloatArray, B: FloatArray, Q: FloatArray, tol: float) -> No
         modes = ", ".join(_fmt(lam) for lam in bad)
         noun = "mode at" if len(bad) == 1 else "modes at"
         verb = "is" if len(bad) == 1 else "are"
-        raise ControlDesignError(f"(A, B) is not stabilisable: {noun} {modes} {verb} uncontrollable")
+        raise ControlDesignError(f"(A, B) is not stabilisable: {noun} {modes} {verb} uncontrollable",
+                                 code="not-stabilisable")
     # A stabilising ARE solution exists iff, besides stabilisability, no mode on the imaginary
     # axis is unobservable through Q.  (An unobservable mode with Re > 0 is harmless: the
     # stabilising solution then mirrors it.)  Q v = 0 iff Q^(1/2) v = 0 for Q >= 0.
@@ -165,7 +166,8 @@ def _check_design(A: FloatArray, B: FloatArray, Q: FloatArray, tol: float) -> No
         modes = ", ".join(_fmt(lam) for lam in blind)
         raise ControlDesignError(
             f"(A, Q) is not detectable: mode at {modes} (on the imaginary axis) is not weighted by Q, "
-            "so no stabilising Riccati solution exists; add weight on that mode"
+            "so no stabilising Riccati solution exists; add weight on that mode",
+            code="not-stabilisable", param="Q",
         )
 
 

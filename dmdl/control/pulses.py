@@ -1,8 +1,9 @@
 """Pulse atoms on the damped pendulum (Section 2.3): dumbbell and bean pulse trains.
 
-The plant is (2.5), ``xddot + xdot + sin x = u`` (plant ``pendulum``), with ``x = 0`` hanging.
-A pulse train is an open-loop input ``u(t)`` that turns the pendulum by ``2 pi`` per period,
-from rest at ``2 k pi`` to rest at ``2 (k + 1) pi`` (Thm 2.3.1, Thm 2.3.2).  The trains here are
+The plant is (2.5) with a damping ``c > 0``, ``xddot + c xdot + sin x = u`` (plant ``pendulum``,
+parameter ``damping``; the thesis has ``c = 1``), with ``x = 0`` hanging.  A pulse train is an
+open-loop input ``u(t)`` that turns the pendulum by ``2 pi`` per period, from rest at ``2 k pi``
+to rest at ``2 (k + 1) pi`` (Thm 2.3.1, Thm 2.3.2).  The trains here are
 the limits ``eps -> 0`` that Lemmas 2.3.1 and 2.3.2 describe ("u approaches one period of
 positive pulse ...") with the ``eps``-strips of Definitions 2.3.1 and 2.3.2 kept as an option:
 
@@ -19,6 +20,32 @@ positive pulse ...") with the ``eps``-strips of Definitions 2.3.1 and 2.3.2 kept
 
 The pulses are counted by the winding of ``(u, udot)`` (Lemma 2.3.1 iii, 2.3.2 iii), see
 :func:`winding_count`.
+
+**Any damping** (:func:`kick_design`).  The proof of Thm 2.3.1 is written for ``c = 1``; redone
+for ``c > 0`` its four steps give:
+
+1. the kick: under (2.7) with damping, ``xddot + c xdot = 0``, ``c x + xdot`` is constant, so
+   the coast from ``(0, v0)`` aims at ``(2 pi, 0)`` when ``v0 = 2 pi c``; by (2.8) and
+   Lemma 2.3.1 ii the positive pulse gives ``v0 = 2 pi alpha1 / w``: ``alpha1 = c w``;
+2. the coast: ``x = 2 pi (1 - exp(-c t))`` reaches ``3 pi / 2`` after ``ln 4 / c`` at the speed
+   ``c pi / 2``; there (2.9) becomes ``y'' + c y' + y = 0`` (``y = x - 2 pi``) from
+   ``(-pi/2, c pi/2)``, which crosses ``y = 0`` after
+   ``tau(c) = arccos(c/2) / sqrt(1 - c^2/4)`` (``1`` at ``c = 2``,
+   ``arccosh(c/2) / sqrt(c^2/4 - 1)`` above) at the speed ``(pi / 2) exp(-c tau / 2)``
+   (``c^2 + 4 (1 - c^2/4) = 4`` makes the amplitude c-free): ``t2 - t1 = ln 4 / c + tau(c)``;
+3. the brake: ``alpha2 = w v2 / (2 pi)`` with ``v2 = (pi / 2) exp(-c tau(c) / 2)``;
+4. the final rest: the linearisation at ``2 pi`` decays like ``exp(-sigma t)``,
+   ``sigma = c / 2`` (``c <= 2``) or ``c / 2 - sqrt(c^2/4 - 1)``: the default rest is
+   ``12.5 / sigma`` (25 s at ``c = 1``).
+
+At ``c = 1`` these are Thm 2.3.1's numbers exactly.  Step 1 neglects gravity, which is only
+right when ``v0`` is well above the speed 2 that clears the top: below ``c ~ 0.6``, ``2 pi c``
+does not even reach ``x = pi``.  The kicks that turn exactly once form the interval
+``(v_lo, v_hi)`` between the stable manifolds of the saddles ``(pi, 0)`` and ``(3 pi, 0)``
+(integrated backwards from the saddles on (2.5)); ``v0`` is ``2 pi c`` clipped to the middle
+half of that interval, and where it is clipped, ``t2`` and ``v2`` are those of the coast on
+(2.5) itself (not (2.7), (2.9)).  Below ``c = `` :data:`MIN_DAMPING` the interval is narrower
+than 5 % of ``v0`` and the trains refuse the damping.
 
 Where the printed text is read, not copied:
 
@@ -37,25 +64,137 @@ Where the printed text is read, not copied:
 
 from __future__ import annotations
 
-__all__ = ["DumbbellTrain", "BeanTrain", "winding_count", "pulse_count", "DUMBBELL_T2_REST"]
+__all__ = [
+    "DumbbellTrain", "BeanTrain", "winding_count", "pulse_count", "DUMBBELL_T2_REST",
+    "KickDesign", "kick_design", "settle_time", "TurnCheck", "check_turn", "MIN_DAMPING",
+    "END_TOL_X", "END_TOL_V",
+]
 
+import functools
 import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dmdl.control.base import Controller
-from dmdl.errors import ParameterError, ShapeError
+from dmdl.errors import ControlDesignError, ParameterError, ShapeError
 from dmdl.errors import positive as _positive
+
+if TYPE_CHECKING:
+    from dmdl.plants.base import Plant
 
 FloatArray = NDArray[np.float64]
 
 #: ``ln 4 + 2 pi / (3 sqrt 3)``: the coast from the kick to ``x = 2 pi`` in the proof of Thm 2.3.1
 DUMBBELL_T2_REST: float = math.log(4.0) + 2.0 * math.pi / (3.0 * math.sqrt(3.0))
 
-# The final rest (alpha3 / beta2) when beta2 is not given: the linearisation of (2.5) at 2 pi
-# decays like exp(-t/2), so 25 s brings an O(1) residual below 1e-5 rad (Thm 2.3.1: "select a
-# small enough beta2 so that x will rest at the new equilibrium").
-_DEFAULT_SETTLE = 25.0
+#: below this damping the kicks that turn exactly once span less than 5 % of the kick (see
+#: :func:`kick_design`): no train made of (2.8)-sized pulses can be trusted to hit them
+MIN_DAMPING: float = 0.05
+
+#: the turn's end is "at rest at the target" within these (rad, rad/s): a tenth of the
+#: stable well's width is far inside the region any hold at the point recovers from, and ten
+#: times the error that sampling at 100 Hz or faster leaves (measured: below 5e-3)
+END_TOL_X: float = 0.05
+END_TOL_V: float = 0.05
+
+
+def _decay_rate(c: float) -> float:
+    """The slowest decay rate of ``y'' + c y' + y = 0``, the linearisation of (2.5) at ``2 k pi``."""
+    return c / 2.0 if c <= 2.0 else c / 2.0 - math.sqrt(c * c / 4.0 - 1.0)
+
+
+def settle_time(damping: float) -> float:
+    """The default final rest: ``12.5 / sigma(c)`` s, which takes an O(1) residual below 1e-5 rad
+    (Thm 2.3.1: "select a small enough beta2 so that x will rest at the new equilibrium");
+    25 s at the thesis's ``c = 1``."""
+    return 12.5 / _decay_rate(_damping(damping))
+
+
+def _damping(c: object) -> float:
+    try:
+        v = float(c)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ParameterError(f"damping: expected a real number > 0, got {c!r}", param="damping") from None
+    if not math.isfinite(v) or v <= 0:
+        raise ParameterError(
+            f"damping: the pulse trains need a damping c > 0 (the rests of Thm 2.3.1 end at an attracting "
+            f"equilibrium), got damping = {v:g}", param="damping")
+    if v < MIN_DAMPING:
+        raise ParameterError(
+            f"damping: with damping = {v:g} the kicks that turn the pendulum exactly once span less than 5 % "
+            f"of the kick (the window narrows to the speed 2 as c -> 0); the trains need damping >= {MIN_DAMPING:g}",
+            param="damping")
+    return v
+
+
+def _coast(c: float, x0: float, v0: float, x1: float, steps: int) -> tuple[float, float]:
+    """``(v, t)`` at ``x1`` of the coast of (2.5), ``u = 0``, from ``(x0, v0)`` with ``v > 0``:
+    RK4 in ``x`` on ``dv/dx = -c - sin x / v`` and Simpson on ``dt/dx = 1 / v``."""
+    h = (x1 - x0) / steps
+    x, v, t = x0, v0, 0.0
+    sin = math.sin
+    for _ in range(steps):
+        k1 = -c - sin(x) / v
+        vm1 = v + 0.5 * h * k1
+        k2 = -c - sin(x + 0.5 * h) / vm1
+        vm2 = v + 0.5 * h * k2
+        k3 = -c - sin(x + 0.5 * h) / vm2
+        k4 = -c - sin(x + h) / (v + h * k3)
+        v1 = v + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        t += h / 6.0 * (1.0 / v + 4.0 / vm2 + 1.0 / v1)
+        x, v = x + h, v1
+    return v, t
+
+
+@dataclass(frozen=True)
+class KickDesign:
+    """The coast of one turn at damping ``c`` (:func:`kick_design`).
+
+    ``v0``: the speed the kick gives; ``coast``: the time from the kick's end to ``x = 2 pi``
+    (``t2 - t1``); ``v_brake``: the speed there, which the dumbbell's negative pulse takes out;
+    ``window``: the kicks ``(v_lo, v_hi)`` that turn exactly once; ``thesis``: True when ``v0`` is
+    Thm 2.3.1's ``2 pi c`` and ``coast``, ``v_brake`` its closed forms.
+    """
+
+    damping: float
+    v0: float
+    coast: float
+    v_brake: float
+    window: tuple[float, float]
+    thesis: bool
+
+
+@functools.lru_cache(maxsize=64)
+def kick_design(damping: float = 1.0) -> KickDesign:
+    """The kick, the coast and the brake of Thm 2.3.1's proof at damping ``c`` (module docstring).
+
+    ``c = 1`` gives ``v0 = 2 pi``, ``coast = ln 4 + 2 pi / (3 sqrt 3)``,
+    ``v_brake = (pi / 2) exp(-pi / (3 sqrt 3))`` (Thm 2.3.1).  About 1 ms (cached).
+    """
+    c = _damping(damping)
+    # the window: backwards along the stable manifolds of the saddles pi and 3 pi, which leave
+    # them (backwards) with slope |lambda_s| = (c + sqrt(c^2 + 4)) / 2 of y'' + c y' - y = 0
+    lam, d = 0.5 * (c + math.sqrt(c * c + 4.0)), 1e-4
+    v_lo, _ = _coast(c, math.pi - d, lam * d, 0.0, 400)
+    v_hi, _ = _coast(c, 3.0 * math.pi - d, lam * d, 0.0, 1200)
+    quarter = 0.25 * (v_hi - v_lo)
+    aim = 2.0 * math.pi * c  # step 1: c x + xdot = const under (2.7)
+    if v_lo + quarter <= aim <= v_hi - quarter:
+        # steps 2 and 3: (2.7) to 3 pi / 2, then (2.9) with damping c to the crossing of 2 pi
+        s = c / 2.0
+        if abs(c - 2.0) < 1e-9:
+            tau = 1.0
+        elif c < 2.0:
+            tau = math.acos(s) / math.sqrt(1.0 - s * s)
+        else:
+            tau = math.acosh(s) / math.sqrt(s * s - 1.0)
+        return KickDesign(c, aim, math.log(4.0) / c + tau, 0.5 * math.pi * math.exp(-s * tau), (v_lo, v_hi), True)
+    v0 = min(max(aim, v_lo + quarter), v_hi - quarter)
+    v2, coast = _coast(c, 0.0, v0, 2.0 * math.pi, 800)
+    return KickDesign(c, v0, coast, v2, (v_lo, v_hi), False)
 
 
 
@@ -84,6 +223,7 @@ class _PulseTrain(Controller):
     """
 
     period: float
+    damping: float
     _edges: tuple[float, ...]
 
     def __init__(self, n: int) -> None:
@@ -146,15 +286,19 @@ def _ramp(tau: FloatArray, start: float, slope: float, k: int) -> FloatArray:
 
 
 class DumbbellTrain(_PulseTrain):
-    """The dumbbell pulse train of Def. 2.3.1 with the parameters of Thm 2.3.1.
+    """The dumbbell pulse train of Def. 2.3.1 with the parameters of Thm 2.3.1, at damping ``c``.
 
-    ``alpha1 = w``, ``alpha2 = (w / 4) exp(-pi / (3 sqrt 3))``,
+    At the thesis's ``c = 1``: ``alpha1 = w``, ``alpha2 = (w / 4) exp(-pi / (3 sqrt 3))``,
     ``beta1 = alpha3 / (ln 4 + 2 pi / (3 sqrt 3))``: the positive pulse sets ``xdot = 2 pi``
     (so that ``x + xdot = 2 pi`` under (2.7)), the pendulum coasts for ``ln 4 + 2 pi/(3 sqrt 3)``
     to ``x = 2 pi``, where the negative pulse, starting at
     ``t2 = 2 pi / w + ln 4 + 2 pi / (3 sqrt 3)``, takes out the remaining
     ``(pi / 2) exp(-pi / (3 sqrt 3))``; the final rest ``alpha3 / beta2`` lets the damping settle
-    the pendulum at ``2 pi``.  ``n`` pairs turn it by ``2 pi n``; ``n < 0`` flips every sign.
+    the pendulum at ``2 pi``.  At any ``c``: ``alpha1 = w v0 / (2 pi)``,
+    ``beta1 = alpha3 / coast``, ``alpha2 = w v_brake / (2 pi)`` with the :class:`KickDesign` of
+    :func:`kick_design` (``v0 = 2 pi c``, ``coast = ln 4 / c + tau(c)``,
+    ``v_brake = (pi/2) exp(-c tau(c) / 2)`` where Thm 2.3.1's approximations hold).  ``n`` pairs
+    turn it by ``2 pi n``; ``n < 0`` flips every sign.
 
     Parameters
     ----------
@@ -166,12 +310,14 @@ class DumbbellTrain(_PulseTrain):
         Depth of the strips: ``u`` drifts to ``-alpha3 eps`` between the pulses (with ``eps > 0``).
     beta2 : float, optional
         Slope factor of the final strip; the final rest lasts ``alpha3 / beta2``.  Defaults to
-        ``alpha3 / 25`` (a 25 s rest, long enough for an error below 1e-4 rad).
+        ``alpha3 /`` :func:`settle_time` (25 s at ``c = 1``: an error below 1e-4 rad).
     eps : float
         Width of the pulse space (Def. 2.3.1); 0 gives the limit train of Lemma 2.3.1
         (``u = 0`` in the rests).
     alpha1, alpha2, beta1 : float, optional
-        Override Thm 2.3.1's choices.
+        Override the choices above.
+    damping : float
+        The plant's ``c > 0`` (thesis: 1); below :data:`MIN_DAMPING` a ParameterError.
     """
 
     def __init__(
@@ -184,16 +330,24 @@ class DumbbellTrain(_PulseTrain):
         alpha1: float | None = None,
         alpha2: float | None = None,
         beta1: float | None = None,
+        damping: float = 1.0,
     ) -> None:
         super().__init__(n)
         self.omega = _positive("omega", omega)
         self.alpha3 = _positive("alpha3", alpha3)
         self.eps = _nonneg("eps", eps)
+        self.damping = _damping(damping)
         w = self.omega
-        self.alpha1 = w if alpha1 is None else _positive("alpha1", alpha1)
-        self.alpha2 = (w / 4.0) * math.exp(-math.pi / (3.0 * math.sqrt(3.0))) if alpha2 is None else _positive("alpha2", alpha2)
-        self.beta1 = self.alpha3 / DUMBBELL_T2_REST if beta1 is None else _positive("beta1", beta1)
-        self.beta2 = self.alpha3 / _DEFAULT_SETTLE if beta2 is None else _positive("beta2", beta2)
+        kick = self.kick = kick_design(self.damping)
+        if self.damping == 1.0 and kick.thesis:
+            # Thm 2.3.1's own expressions (the general ones agree with them to rounding)
+            a1, a2, coast = w, (w / 4.0) * math.exp(-math.pi / (3.0 * math.sqrt(3.0))), DUMBBELL_T2_REST
+        else:
+            a1, a2, coast = w * kick.v0 / (2.0 * math.pi), w * kick.v_brake / (2.0 * math.pi), kick.coast
+        self.alpha1 = a1 if alpha1 is None else _positive("alpha1", alpha1)
+        self.alpha2 = a2 if alpha2 is None else _positive("alpha2", alpha2)
+        self.beta1 = self.alpha3 / coast if beta1 is None else _positive("beta1", beta1)
+        self.beta2 = self.alpha3 / settle_time(self.damping) if beta2 is None else _positive("beta2", beta2)
         tp = 2.0 * math.pi / w
         self.t1 = tp  #: end of the positive pulse
         self.t2 = tp + self.alpha3 / self.beta1  #: start of the negative pulse (Thm 2.3.1)
@@ -217,15 +371,16 @@ class DumbbellTrain(_PulseTrain):
 
 
 class BeanTrain(_PulseTrain):
-    """The bean pulse train of Def. 2.3.2 (three arcs, ``w2 >> w1``), for Thm 2.3.2.
+    """The bean pulse train of Def. 2.3.2 (three arcs, ``w2 >> w1``), for Thm 2.3.2, at damping ``c``.
 
     The three arcs carry the impulses ``pi alpha1 / w1``, ``(alpha1 - alpha2) pi / w2`` and
     ``-pi alpha2 / w1`` (Lemma 2.3.2 ii), all within ``2 pi / w1 + pi / w2``.  The analogue of
-    Thm 2.3.1's choice, used when ``alpha1`` is not given: the net impulse is the ``2 pi`` that
-    makes ``x + xdot = 2 pi`` under (2.7),
-    ``pi (alpha1 - alpha2) (1 / w1 + 1 / w2) = 2 pi``, with the negative arc in the dumbbell's
-    proportion ``alpha2 / alpha1 = exp(-pi / (3 sqrt 3)) / 4`` unless ``alpha2`` is given.  The
-    pendulum then coasts to ``2 pi`` and the rest ``2 alpha3 / beta`` lets the damping settle it.
+    Thm 2.3.1's choice, used when ``alpha1`` is not given: the net impulse is the kick ``v0`` of
+    :func:`kick_design` (``2 pi c``, which makes ``c x + xdot = 2 pi c`` under (2.7); ``2 pi`` at
+    ``c = 1``), ``pi (alpha1 - alpha2) (1 / w1 + 1 / w2) = v0``, with the negative arc in the
+    dumbbell's proportion ``alpha2 / alpha1 = exp(-pi / (3 sqrt 3)) / 4`` unless ``alpha2`` is
+    given.  There is no brake at ``2 pi``: the pendulum coasts into the well of ``2 pi`` and the
+    rest ``2 alpha3 / beta`` lets the damping settle it there.
 
     Parameters
     ----------
@@ -241,6 +396,8 @@ class BeanTrain(_PulseTrain):
         Width of the pulse space; 0 gives the limit train.
     alpha1, alpha2 : float, optional
         The arcs' radii; see above for the defaults.
+    damping : float
+        The plant's ``c > 0`` (thesis: 1); below :data:`MIN_DAMPING` a ParameterError.
     """
 
     def __init__(
@@ -253,6 +410,7 @@ class BeanTrain(_PulseTrain):
         eps: float = 0.0,
         alpha1: float | None = None,
         alpha2: float | None = None,
+        damping: float = 1.0,
     ) -> None:
         super().__init__(n)
         self.omega1 = _positive("omega1", omega1)
@@ -261,16 +419,18 @@ class BeanTrain(_PulseTrain):
             raise ParameterError(f"bean train: expected omega2 > omega1 (w2 >> w1), got {self.omega2} <= {self.omega1}")
         self.alpha3 = _positive("alpha3", alpha3)
         self.eps = _nonneg("eps", eps)
+        self.damping = _damping(damping)
+        self.kick = kick_design(self.damping)
         w1, w2 = self.omega1, self.omega2
         ratio = math.exp(-math.pi / (3.0 * math.sqrt(3.0))) / 4.0
-        net = 2.0 / (1.0 / w1 + 1.0 / w2)  # alpha1 - alpha2 for a net impulse of 2 pi
+        net = self.kick.v0 / (math.pi * (1.0 / w1 + 1.0 / w2))  # alpha1 - alpha2 for a net impulse v0
         if alpha1 is None:
             self.alpha2 = net * ratio / (1.0 - ratio) if alpha2 is None else _positive("alpha2", alpha2)
             self.alpha1 = net + self.alpha2
         else:
             self.alpha1 = _positive("alpha1", alpha1)
             self.alpha2 = self.alpha1 * ratio if alpha2 is None else _positive("alpha2", alpha2)
-        self.beta = 2.0 * self.alpha3 / _DEFAULT_SETTLE if beta is None else _positive("beta", beta)
+        self.beta = 2.0 * self.alpha3 / settle_time(self.damping) if beta is None else _positive("beta", beta)
         self.s1 = math.pi / w1  #: end of the slow rising arc
         self.s2 = self.s1 + math.pi / w2  #: end of the fast falling arc
         self.s3 = self.s2 + math.pi / w1  #: end of the negative arc
@@ -372,3 +532,108 @@ def pulse_count(t: ArrayLike, u: ArrayLike, level: float | None = None) -> tuple
             state = 0
     return pos, neg
 
+
+
+# -- the design-time check: does the train turn the model, as the executor runs it? ----------
+
+
+@dataclass(frozen=True)
+class TurnCheck:
+    """What :func:`check_turn` measured: the state when the train ends (``x_end``, after
+    ``t_end`` s) and, when the link was not yet at rest then, the further coast ``t_settle``
+    it took under ``u = 0`` to come within the tolerances (0 if it ended at rest)."""
+
+    x_end: tuple[float, float]
+    t_end: float
+    t_settle: float
+    target: float
+
+
+#: held runs of one input value at least this long are integrated in coarse samples (the
+#: model is autonomous and the held value is the same, so this is the executor's run exactly)
+_COARSE_RUN = 0.5
+
+
+def _advance(backends: dict[float, object], plant: Plant, rate_hz: float, u_max: float,
+             x: NDArray, u: float, samples: int) -> NDArray:
+    """``samples`` samples at ``rate_hz`` holding ``u``; a long run as few coarse samples."""
+    from dmdl.plants.sim import SimBackend
+
+    length = samples / rate_hz
+    pieces = samples if length < _COARSE_RUN else max(1, math.ceil(length / _COARSE_RUN))
+    rate = pieces / length
+    b = backends.get(rate)
+    if b is None:
+        b = backends[rate] = SimBackend(plant, rate, u_max=np.array([u_max]))
+    assert isinstance(b, SimBackend)
+    b.start(x)
+    uu = np.array([u])
+    for _ in range(pieces):
+        _, x = b.step(uu)
+    return np.asarray(x, dtype=float)
+
+
+def check_turn(train: _PulseTrain, plant: Plant, x0: ArrayLike, rate_hz: float, u_max: float,
+               where: str = "", delay_samples: int = 0) -> TurnCheck:
+    """Run ``train`` on the nonlinear ``plant`` from ``x0`` as the executor does, or refuse it.
+
+    The executor calls the train once per sample of the script's rate, from ``reset`` until
+    :meth:`~dmdl.control.base.Controller.finished`, and holds each value (zero-order hold),
+    saturated to ``|u| <= u_max``; here the same samples ``u_of_t(k / rate_hz)`` drive
+    :class:`~dmdl.plants.sim.SimBackend`.  The turn is sound when the train ends within
+    :data:`END_TOL_X`, :data:`END_TOL_V` of rest at ``x0 + 2 pi n``, or, having ended in the well
+    of that point (energy ``xdot^2/2 + 1 - cos(x - x_T)`` below 1, half the saddle's 2, from
+    which ``u = 0`` cannot leave it: the energy only falls), it comes within them by coasting
+    for at most :func:`settle_time` (``12.5 / sigma(c)``, the default final rest).
+
+    Otherwise a ControlDesignError, code ``cannot-turn``, saying where the train leaves the link.
+    ``where`` names ``x0`` in the message (e.g. "up").  About 2 ms per pulse at 200 Hz.
+    """
+    x0a = np.asarray(x0, dtype=float).reshape(2)
+    target = float(x0a[0]) + 2.0 * math.pi * train.n
+    rate = float(rate_hz)
+    # the samples the executor takes: k / rate for k = 0, 1, ... until finished (t >= duration)
+    k_end = max(1, math.ceil((train.duration - 1e-12) * rate - 1e-9))
+    uk = np.clip(np.asarray(train.u_of_t(np.arange(k_end) / rate), dtype=float), -u_max, u_max)
+    if delay_samples > 0:
+        uk = np.concatenate([np.zeros(min(int(delay_samples), k_end)), uk])[:k_end]
+    backends: dict[float, object] = {}
+    x = x0a.copy()
+    i = 0
+    while i < k_end:
+        j = i + 1
+        while j < k_end and uk[j] == uk[i]:
+            j += 1
+        x = _advance(backends, plant, rate, u_max, x, float(uk[i]), j - i)
+        i = j
+    x_end = (float(x[0]), float(x[1]))
+
+    def at_rest(s: NDArray) -> bool:
+        return abs(s[0] - target) <= END_TOL_X and abs(s[1]) <= END_TOL_V
+
+    def in_well(s: NDArray) -> bool:
+        return abs(s[0] - target) < math.pi and 0.5 * s[1] ** 2 + 1.0 - math.cos(s[0] - target) < 1.0
+
+    t_settle = 0.0
+    if not at_rest(x) and in_well(x):
+        limit, step = settle_time(train.damping), 0.5
+        while t_settle < limit and not at_rest(x):
+            x = _advance(backends, plant, 1.0 / step, u_max, x, 0.0, 1)
+            t_settle += step
+    if at_rest(x):
+        return TurnCheck(x_end, k_end / rate, t_settle, target)
+    name = f"{where} (x = {x0a[0]:.4g} rad)" if where else f"x = {x0a[0]:.4g} rad"
+    stable = abs(x0a[1]) < 1e-9 and abs(math.remainder(float(x0a[0]), 2.0 * math.pi)) < 1e-9
+    why = ("" if stable else
+           "; it assumes the link starts at rest at a stable equilibrium (x = 2 k pi, hanging down), "
+           "from which the kick's speed is aimed")
+    turns = (x_end[0] - x0a[0]) / (2.0 * math.pi)
+    rest, need = train.period - train._edges[-1], settle_time(train.damping)
+    if stable and rest < need:
+        why += (f"; its rest after each turn ({rest:.3g} s) is shorter than the {need:.3g} s the damping "
+                f"{train.damping:g} takes to settle the link (12.5 / sigma): leave beta2 (beta) at its default")
+    raise ControlDesignError(
+        f"from {name} the train cannot turn{why}: run on the model at {rate:g} Hz, |u| <= {u_max:g}, it ends "
+        f"after {k_end / rate:.3g} s leaving the link at x = {x_end[0]:.4g} rad, x_dot = {x_end[1]:.3g} rad/s "
+        f"({turns:+.2f} turns), not at rest at x = {target:.4g} rad ({train.n:+d} turns)",
+        code="cannot-turn")
