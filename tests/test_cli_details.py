@@ -295,8 +295,8 @@ def test_one_atom_is_one_atom_use(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr
     assert f"ok: {f}: pendulum, 1 atom use (rest); starts at down" in proc.stdout
     assert "\n1 mode, 2 transitions\n" in proc.stdout
-    run = dmdl("run", str(f), "--until", "0.001")
-    assert run.returncode == 0 and ", 1 sample, j = 0" in run.stdout, run.stdout + run.stderr
+    run = dmdl("run", str(f), "--until", "0.001")  # stops the 1 s hold at once: cut, exit 4
+    assert run.returncode == 4 and ", 1 sample, j = 0" in run.stdout, run.stdout + run.stderr
     two = dmdl("check", str(SCRIPTS / "swingup.chor"))
     assert "3 atom uses (settle, pump, balance)" in two.stdout
 

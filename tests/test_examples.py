@@ -61,7 +61,8 @@ a run that faults (exit 3, stopped safely: a watchdog on a loaded machine, or th
 board's two turns after an unlucky hand-off) is run again, RIG_ATTEMPTS times in all.
 
 Epilogues.  The section starts at a line ``examples...:`` that is not indented and ends at the
-next line that is not indented.  Each line is ``COMMAND  what it does`` (two spaces), or, if
+next line that is not indented.  Each line is ``COMMAND  what it does`` (two spaces; a
+description with ``(exit N`` expects that exit code, else 0), or, if
 any line starts with ``$ ``, the section is a transcript: ``$ `` lines are commands, the lines
 right after one (to a blank line; a trailing ``  <- note`` dropped) are its output.
 
@@ -384,7 +385,10 @@ def help_cases() -> list[Case]:
             cmds = _transcript_commands([l for _, l in section], lambda n, s=section, p=prefix: f"{p}:{s[n][0]}",
                                         0, (), stop_at_blank=True)
         else:  # one command a line, then two spaces and what it does
-            cmds = [Cmd(re.split(r"\s{2,}", l.strip())[0], f"{prefix}:{n}") for n, l in section if l.strip()]
+            # a description may state the exit code the command ends with: "(exit 4, cut)"
+            cmds = [Cmd(re.split(r"\s{2,}", l.strip())[0], f"{prefix}:{n}",
+                        int(m.group(1)) if (m := re.search(r"\(exit (\d+)", l)) else 0)
+                    for n, l in section if l.strip()]
         cases += group_commands(cmds, prefix)
     return cases
 

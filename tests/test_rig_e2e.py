@@ -252,9 +252,9 @@ def test_two_percent_of_bytes_dropped_succeeds_or_stops_safely(rig, tmp_path, di
     proc = start_host(emu, log, "--until", "6")
     out, err = finish(proc)
     check_no_traceback(err)
-    assert proc.returncode in (0, 3), err
-    s = strict_json(out) if proc.returncode == 0 else json.loads(out)
-    assert s["status"] == {0: "completed", 3: "faulted"}[proc.returncode]
+    assert proc.returncode in (4, 3), err  # --until 6 stops the 20 s run: cut, unless it faulted
+    s = strict_json(out) if proc.returncode == 4 else json.loads(out)
+    assert s["status"] == {4: "cut", 3: "faulted"}[proc.returncode]
     if proc.returncode == 3:
         assert s["fault"]["kind"] == "plant" and len(s["fault"]["message"]) > 20
     time.sleep(0.3)  # the device's watchdog (100 ms), should the host's DISARM be lost on the air
@@ -445,7 +445,7 @@ def test_offset_calibrates_the_link_angle(rig, tmp_path):
     log = tmp_path / "offset.csv"
     proc = start_host(emu, log, "--offset", "theta2=5deg", "--until", "0.5")
     out, err = finish(proc)
-    assert proc.returncode in (0, 3), err
+    assert proc.returncode in (4, 3), err  # --until 0.5 cuts the run in its first atom
     check_no_traceback(err)
     rows = read_csv(log)
     assert rows, err

@@ -14,6 +14,22 @@ on hardware, or at the located time with ``continuous=True``.
 Zeno behaviour and chattering end the run with a fault naming the guard, the mode and the
 state: more than ``max_jumps_per_instant`` transitions at one sample, or more than
 ``max_jumps_per_second`` in any second.  Normal endings are a :class:`RunResult` with a status.
+
+The status tells the truth about the string (not in the REPL's live mode, where the string
+grows as it runs):
+
+- ``completed``: the string finished.  Its last atom ended by its own condition (duration,
+  ``until``, a train's natural end), or it has no end of its own (a final hold or circle with
+  no duration and no ``until``) and the run's ``for`` ended it, a hold with its state caught;
+- ``cut``: a limit (``--until T``, or the run's ``for T``) stopped the string before its last
+  atom, or an atom before its own end.  ``RunResult.cut`` names the atom, the time and the limit;
+- ``faulted``: among the faults, ``never-caught`` (a hold whose state has not entered its region
+  within ``AtomPlan.catch_dwell`` seconds, or by the time the hold ended by its duration or the
+  run's ``for``) and ``never-ended`` (an atom still running at its ``AtomPlan.limit``);
+- ``aborted``: Ctrl-C or SIGTERM.
+
+Memory is bounded on a run of any length: of the transitions, the first and the latest
+``max_transitions / 2`` are kept (``transitions_dropped`` counts the others).
 """
 
 from __future__ import annotations
@@ -39,7 +55,9 @@ from dmdl.plants.sim import Backend
 
 @dataclass
 class RunResult:
-    """How a run ended: ``status`` is "completed", "faulted" or "aborted"."""
+    """How a run ended: ``status`` is "completed", "cut", "faulted" or "aborted" (see the module
+    docstring).  ``cut`` is ``{"atom", "mode", "t", "by", "atom_elapsed_s", "not_run"}`` for a cut
+    run, else None."""
 
     status: str
     plant: str
@@ -52,6 +70,8 @@ class RunResult:
     fault: dict[str, Any] | None = None
     samples: int = 0
     link: dict[str, Any] | None = None
+    cut: dict[str, Any] | None = None
+    transitions_dropped: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -69,8 +89,11 @@ class RunResult:
             "max_abs_u": self.max_abs_u,
             "u_max": self.u_max,
             "fault": self.fault,
+            "cut": self.cut,
             "samples": self.samples,
         }
+        if self.transitions_dropped:
+            d["transitions_dropped"] = self.transitions_dropped
         if self.link is not None:
             d["link"] = self.link
         d.update(self.extra)
@@ -125,6 +148,7 @@ class Executor:
         realtime: bool = False,
         max_jumps_per_instant: int = 16,
         max_jumps_per_second: float = 100.0,
+        max_transitions: int = 20_000,
         live: bool = False,
     ) -> None:
         self.plan = plan
@@ -139,6 +163,9 @@ class Executor:
         self.max_jumps_per_instant = max_jumps_per_instant
         self.max_jumps_per_second = max_jumps_per_second
         self.transitions: list[dict[str, Any]] = []
+        self.max_transitions = max(2, int(max_transitions))
+        self.transitions_dropped = 0
+        self.cut: dict[str, Any] | None = None
         self.atom_records: list[dict[str, Any]] = []
         self.j = 0
         self._jump_times: deque[float] = deque()
@@ -176,6 +203,10 @@ class Executor:
         rec: dict[str, Any] = {"t": round(t, 9), "j": self.j, "from": src, "to": dst, "guard": guard}
         if t_located is not None:
             rec["t_located"] = round(t_located, 9)
+        if len(self.transitions) >= self.max_transitions:
+            # bounded memory: keep the first half as it was, and the latest ones after it
+            del self.transitions[self.max_transitions // 2]
+            self.transitions_dropped += 1
         self.transitions.append(rec)
         if self.log is not None:
             self.log.transition(rec)
@@ -206,17 +237,58 @@ class Executor:
         except (ValueError, ArithmeticError):
             return None
 
-    def _end_reason(self, act: _Active, t: float, ctx: GuardContext) -> tuple[str, Guard | None] | None:
+    def _end_reason(self, act: _Active, t: float, ctx: GuardContext) -> tuple[str, Guard | None, bool] | None:
+        """Why the atom ends at this sample: the text, the guard that fired, and whether it is
+        the atom's duration; None while it runs on."""
         a = act.plan
         x = ctx.x
         # the until guard updates its memory at every sample, so evaluate it first
         if act.until is not None and act.until.fires(ctx):
-            return f"until {act.until.description}", act.until
+            return f"until {act.until.description}", act.until, False
         if a.duration is not None and t - act.t_start >= a.duration - 1e-9:
-            return f"after {a.duration:g} s", None
+            return f"after {a.duration:g} s", None, True
         if act.controller.finished(t, x):
-            return f"{a.controller_name or a.kind} complete", None
+            return f"{a.controller_name or a.kind} complete", None, False
         return None
+
+    def _never_caught(self, act: _Active, x: NDArray, when: str) -> _Fault:
+        inv = act.invariant
+        assert inv is not None
+        return _Fault("never-caught", f"hold '{act.plan.name}' never entered {inv.description} {when}: "
+                      "its controller never caught the state", guard=inv.description, mode=act.mode,
+                      state=x, dwell_s=act.plan.catch_dwell)
+
+    def _check_caught(self, act: _Active, x: NDArray, why: str) -> None:
+        """A hold ending by its duration or the run's ``for`` must have caught its state."""
+        if act.plan.kind == "hold" and act.invariant is not None and not act.inv_entered and not self.live:
+            raise self._never_caught(act, x, f"before it ended ({why})")
+
+    def _stop(self, t: float, x: NDArray, ctx: GuardContext | None, by: str, by_run: bool) -> None:
+        """A limit of the run (``by``) is reached at this sample: the string has finished (the
+        run completes) or not (it is cut, recorded in ``self.cut``); a final hold that never
+        caught its state is a fault."""
+        act = self.act
+        if act is None or ctx is None:
+            return  # a string with no atoms: nothing to cut
+        a = act.plan
+        last = act.index == len(self.plan.atoms) - 1
+        endless = a.duration is None and a.make_until is None and act.controller.duration is None
+        if last and endless and (by_run or self.plan.duration is None):
+            # the final atom (a hold, a circle) has no end of its own: the run's end is its end
+            self._check_caught(act, x, by)
+            self._close_atom(t, by)
+            return
+        own = self._end_reason(act, t, ctx) if last else None
+        if own is not None:  # the last atom ends by its own condition at this very sample
+            why, _guard, by_duration = own
+            if by_duration:
+                self._check_caught(act, x, why)
+            self._close_atom(t, why)
+            return
+        self.cut = {"atom": act.plan.name, "mode": act.mode, "t": round(t, 9), "by": by,
+                    "atom_elapsed_s": round(t - act.t_start, 9),
+                    "not_run": [p.name for p in self.plan.atoms[act.index + 1:]]}
+        self._close_atom(t, by)
 
     # -- the run ---------------------------------------------------------------------------
 
@@ -329,18 +401,26 @@ class Executor:
                                  f"{'while holding' if act.idle else 'during hold'} '{act.plan.name}'"
                                  + (" between fragments" if act.idle else ""),
                                  guard=act.invariant.description, mode=act.mode, state=x)
+                elif (not act.inv_entered and not self.live
+                      and t - act.t_start >= act.plan.catch_dwell - 1e-9):
+                    raise self._never_caught(act, x, f"within {act.plan.catch_dwell:g} s")
         if not self.live:
-            if self.until is not None and t >= self.until - 1e-9:
-                self._close_atom(t, f"--until {self.until:g} s")
-                return False
+            # the run's own end first: `--until` at or past it does not cut the run
+            stop = None
             if plan.duration is not None and t >= plan.duration - 1e-9:
-                self._close_atom(t, f"run for {plan.duration:g} s")
+                stop, by_run = f"run for {plan.duration:g} s", True
+            elif self.until is not None and t >= self.until - 1e-9:
+                stop, by_run = f"--until {self.until:g} s", False
+            if stop is not None:
+                self._stop(t, x, ctx, stop, by_run)
                 return False
         # every transition that fires at this sample (bounded: Zeno is a fault)
         jumps_here = 0
         # (ctx is set whenever act is)
         while act is not None and not act.idle and ctx is not None and (reason := self._end_reason(act, t, ctx)) is not None:
-            why, guard = reason
+            why, guard, by_duration = reason
+            if by_duration:
+                self._check_caught(act, x, why)
             t_loc = None
             if guard is not None and self.t_prev is not None and jumps_here == 0:
                 t_loc = self._locate(guard, act, self.t_prev, t, u)
@@ -380,6 +460,10 @@ class Executor:
             if jumps_here > self.max_jumps_per_instant:
                 raise _Fault("zeno", f"{jumps_here} transitions at t = {t:.4f} s without time passing "
                              f"(last guard '{why}')", guard=why, mode=act.mode, state=x)
+        if act is not None and not act.idle and not self.live:
+            lim = act.plan.limit
+            if lim is not None and t - act.t_start >= lim - 1e-9:
+                raise self._never_ended(act, x, lim)
         if act is None:
             u = self._zero_u
             mode = atom = "safe"
@@ -425,6 +509,19 @@ class Executor:
         self.t, self.x = float(t_dev) - t0, np.asarray(x, dtype=float)
         return True
 
+    def _never_ended(self, act: _Active, x: NDArray, lim: float) -> _Fault:
+        a = act.plan
+        why = f" ({a.limit_reason})" if a.limit_reason else ""
+        if act.until is not None:
+            guard: str | None = f"until {act.until.description}"
+            what = f"its guard '{guard}' never fired"
+        else:
+            guard = None
+            what = f"its controller ({a.controller_name or a.kind}) never finished"
+        return _Fault("never-ended", f"{a.kind} '{a.name}' did not end within its limit of {lim:g} s{why}: "
+                      f"{what}", guard=guard, mode=act.mode, state=x, limit_s=lim,
+                      limit_reason=a.limit_reason)
+
     def run(self) -> RunResult:
         """Run the string to its end; the backend is stopped safely whatever happens."""
         status, fault = "completed", None
@@ -433,6 +530,8 @@ class Executor:
             self.start()
             while self.sample():
                 pass
+            if self.cut is not None:
+                status = "cut"
         except BaseException as exc:  # noqa: BLE001 - classified below, re-raised if unknown
             status, fault = self.classify(exc)
         finally:
@@ -445,7 +544,9 @@ class Executor:
         """The status and fault record for an exception that ended the run (others re-raise)."""
         t, x, act = self.t, self.x, self.act
         if isinstance(exc, _Fault):
-            fault = self._fault_record(exc.kind, exc.message, t, act, exc.info.get("state", x), exc.info.get("guard"))
+            extra = {k: v for k, v in exc.info.items() if k not in ("state", "guard", "mode")}
+            fault = self._fault_record(exc.kind, exc.message, t, act, exc.info.get("state", x), exc.info.get("guard"),
+                                       **extra)
         elif isinstance(exc, GuardError):
             where = f"a trigger of atom '{act.plan.name}'" if act is not None else "a trigger"
             fault = self._fault_record("trigger", f"{where} cannot be evaluated at t = {t:.4f} s: {exc}",
@@ -477,6 +578,8 @@ class Executor:
             u_max=float(plan.u_max[0]) if plan.u_max.size == 1 else plan.u_max.tolist(),
             fault=fault,
             samples=self.samples,
+            cut=self.cut if status == "cut" else None,
+            transitions_dropped=self.transitions_dropped,
             link=self.backend.link_stats() if hasattr(self.backend, "link_stats") else None,
         )
 
@@ -486,7 +589,8 @@ class Executor:
             self.atom_records[-1]["ended_by"] = why
 
     def _fault_record(self, kind: str, message: str, t: float, act: _Active | None, x: Any,
-                      guard: str | None) -> dict[str, Any]:
+                      guard: str | None, **extra: Any) -> dict[str, Any]:
+        """The summary's ``fault``; ``extra`` adds what a kind knows (``limit_s``, ``dwell_s``)."""
         x = np.asarray(x, dtype=float)
         return {
             "kind": kind,
@@ -496,6 +600,7 @@ class Executor:
             "atom": act.plan.name if act else None,
             "guard": guard,
             "state": {n: (float(v) if math.isfinite(v) else None) for n, v in zip(self.plant.state_names, x)},
+            **extra,
         }
 
 

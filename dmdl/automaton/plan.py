@@ -8,7 +8,7 @@ carry memory and each use of an atom starts fresh.
 
 from __future__ import annotations
 
-__all__ = ["AtomPlan", "Plan"]
+__all__ = ["AtomPlan", "Plan", "DEFAULT_ATOM_LIMIT_S", "DEFAULT_CATCH_DWELL_S"]
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,6 +21,15 @@ from dmdl.automaton.guards import Guard
 from dmdl.control.base import Controller
 from dmdl.plants.base import Plant
 
+#: A default for :attr:`AtomPlan.limit` that the checker may give a move, turn or circle whose
+#: end it cannot predict (an ``until`` guard that may never fire).  The executor applies only
+#: the ``limit`` a plan carries; this constant is not applied behind the checker's back.
+DEFAULT_ATOM_LIMIT_S = 120.0
+
+#: The default :attr:`AtomPlan.catch_dwell`: how long a hold may run without its state ever
+#: entering its region (its invariant) before the run faults ``never-caught``.
+DEFAULT_CATCH_DWELL_S = 5.0
+
 
 @dataclass
 class AtomPlan:
@@ -31,6 +40,13 @@ class AtomPlan:
     guard), its controller's natural end (a pulse train's last pulse).  ``invariant`` is a
     guard whose value must stay >= 0 once it has been (a hold's region of attraction);
     leaving it is a fault when ``on_exit`` is "fault".
+
+    A hold with an invariant must also be caught: if its state has not entered the region after
+    ``catch_dwell`` seconds of the atom's own time, or when the hold ends by its duration or by
+    the run's ``for`` (whichever comes first), the run faults ``never-caught``.  ``limit`` (seconds
+    of the atom's own time, None: none) bounds an atom whose end may never come; past it the
+    run faults ``never-ended``, and ``limit_reason`` (e.g. "default limit of 120 s for a move")
+    is quoted in the message.  Neither applies in the REPL's live mode.
     """
 
     name: str
@@ -46,6 +62,9 @@ class AtomPlan:
     region: Any = None  # the hold's bounded-input region of attraction, for plots
     point: NDArray | None = None  # the hold's point, for plots
     description: str = ""
+    limit: float | None = None  # seconds of the atom's own time; past it: fault never-ended
+    limit_reason: str = ""  # why the limit is what it is, for the fault message
+    catch_dwell: float = DEFAULT_CATCH_DWELL_S  # seconds a hold may run outside its region, never entered
 
 
 @dataclass

@@ -7,7 +7,7 @@ Modules are imported only when their command runs, so ``dmdl --help`` stays fast
 
 from __future__ import annotations
 
-__all__ = ["main", "EXIT_OK", "EXIT_INVALID", "EXIT_USAGE", "EXIT_FAULT", "EXIT_INTERRUPTED"]
+__all__ = ["main", "EXIT_OK", "EXIT_INVALID", "EXIT_USAGE", "EXIT_FAULT", "EXIT_CUT", "EXIT_INTERRUPTED"]
 
 import argparse
 import importlib
@@ -22,11 +22,13 @@ EXIT_OK = 0
 EXIT_INVALID = 1  # a script rejected by the checker
 EXIT_USAGE = 2  # bad arguments, unreadable file
 EXIT_FAULT = 3  # a run that faulted and was stopped safely
+EXIT_CUT = 4  # a run stopped by a limit (--until, the run's `for`) before its string finished
 EXIT_INTERRUPTED = 130  # Ctrl-C
 
 # command -> module of dmdl.cli; a module missing here is a command not yet built
 COMMANDS: dict[str, str] = {
     "plants": "dmdl.cli.plants",
+    "controllers": "dmdl.cli.controllers",
     "check": "dmdl.cli.check",
     "run": "dmdl.cli.run",
     "repl": "dmdl.cli.repl",
@@ -37,11 +39,12 @@ EPILOG = """\
 examples:
   dmdl plants                       the plant catalogue
   dmdl plants rotary_pendulum       one plant: parameters, equilibria, linearisations
+  dmdl controllers                  the controllers: atom kinds, plants and moves each serves
   dmdl check scripts/swingup.chor   is this choreography valid for its plant?
   dmdl run scripts/swingup.chor     run it on the simulated plant
 
 exit codes: 0 ok, 1 script rejected, 2 usage error, 3 run faulted (stopped safely),
-130 interrupted.
+4 run cut short by --until or the run's `for`, 130 interrupted.
 """
 
 

@@ -46,7 +46,7 @@ class LiveObserver(Observer):
         self.live = Live(console=self.console, refresh_per_second=refresh_hz, transient=False)
         self.live.start()
 
-    def _render(self, t: float, j: int, mode: str, atom: str, x: NDArray, u: NDArray) -> Any:
+    def _render(self, t: float, j: int, mode: str, atom: str, x: NDArray, u: NDArray, end: str = "") -> Any:
         from rich.table import Table
         from rich.progress_bar import ProgressBar
 
@@ -73,6 +73,8 @@ class LiveObserver(Observer):
                         f"crc errors {lk.get('crc_errors')}, dropped {lk.get('dropped_frames')}")
         for e in self._events[-4:]:
             tab.add_row("", f"[dim]{e}[/]")
+        if end:
+            tab.add_row("end", end)
         return tab
 
     def on_sample(self, t: float, j: int, mode: str, atom: str, x: NDArray, u: NDArray) -> None:
@@ -93,11 +95,13 @@ class LiveObserver(Observer):
         the final state (a throttled display would otherwise keep the last frame it drew)."""
         t, j, mode, atom, x, u = self._frame or (0.0, 0, "-", "-", np.zeros(len(self.state_names)),
                                                  np.zeros(len(self.u_max)))
+        end = ""
         if result is not None:
             t = float(result.duration_s)
-            j = len(result.transitions)
+            j = int(result.transitions[-1]["j"]) if result.transitions else 0
             x = np.array([result.final_state.get(n, v) for n, v in zip(self.state_names, x)], dtype=float)
-        return self._render(t, j, mode, atom, x, u)
+            end = _end_text(result)
+        return self._render(t, j, mode, atom, x, u, end)
 
     def close(self, result: Any = None) -> None:
         """Stop the display, first drawing the run's end (``result``: its RunResult, if it ended)."""
@@ -106,6 +110,19 @@ class LiveObserver(Observer):
                 self.live.update(self.final_frame(result), refresh=True)
         finally:
             self.live.stop()
+
+
+def _end_text(result: Any) -> str:
+    """How the run ended, for the display's last frame: a cut or a fault says where."""
+    from rich.markup import escape
+
+    status = str(getattr(result, "status", ""))
+    cut, fault = getattr(result, "cut", None), getattr(result, "fault", None)
+    if status == "cut" and cut:
+        return f"[yellow]cut[/] by {escape(str(cut['by']))} in atom {escape(str(cut['atom']))} at t = {cut['t']:.3f} s"
+    if status == "faulted" and fault:
+        return f"[red]faulted[/] {escape('[' + str(fault['kind']) + ']')} {escape(str(fault['message']))}"
+    return f"[green]{status}[/]" if status == "completed" else status
 
 
 def make_observer(stream: TextIO | None, state_names: list[str], total: float | None,

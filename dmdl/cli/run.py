@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from dmdl.cli import EXIT_FAULT, EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK, EXIT_USAGE
+from dmdl.cli import EXIT_CUT, EXIT_FAULT, EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK, EXIT_USAGE
 from dmdl.errors import plural
 
 HELP = """\
@@ -26,15 +26,21 @@ time.  Every input sent is saturated to the script's bound.
 examples:
   dmdl run scripts/swingup.chor
   dmdl run scripts/swingup.chor --json --log run.csv --plot run.png
-  dmdl run scripts/turns.chor --until 5          stop after 5 s of plant time
+  dmdl run scripts/turns.chor --until 5          stop after 5 s of plant time (exit 4, cut)
   dmdl run scripts/swingup.chor --realtime       pace the simulation by the wall clock
   dmdl run scripts/rig_swingup.chor --device /dev/ttyUSB0
 
 logs: PATH.csv has a header  t,j,mode,atom,u,<states>  and one row per control sample,
 flushed as it goes; PATH.jsonl has the same rows as JSON lines with transition records.
 
+statuses: completed (the string finished: its last atom ended, or a final hold with no end of
+its own held, inside its region, until the run's `for`), cut (--until or the run's `for` stopped
+the string before its last atom or an atom before its own end; the summary's "cut" names the
+atom and the time), faulted (e.g. never-caught: a hold never entered its region; never-ended: an
+atom passed its time limit), aborted.
+
 exit codes: 0 completed, 1 script rejected by the checker, 2 usage error,
-3 faulted (the plant was stopped safely), 130 interrupted.
+3 faulted (the plant was stopped safely), 4 cut, 130 interrupted.
 """
 
 
@@ -94,8 +100,9 @@ def _size(text: str) -> int:
 
 
 def _summary_text(res: Any, plan: Any) -> str:
+    j = res.transitions[-1]["j"] if res.transitions else 0  # the count: old transitions may be dropped
     lines = [f"{res.status}: {plan.filename} on {res.plant} ({'rig' if res.link else 'simulated'}), "
-             f"{res.duration_s:.3f} s, {plural(res.samples, 'sample')}, j = {len(res.transitions)}"]
+             f"{res.duration_s:.3f} s, {plural(res.samples, 'sample')}, j = {j}"]
     for a in res.atoms:
         end = f"{a['end_s']:.3f}" if a["end_s"] is not None else "?"
         lines.append(f"  {a['name']:<16} {a['start_s']:8.3f} -> {end:>8} s   ended by {a['ended_by']}")
@@ -112,6 +119,11 @@ def _summary_text(res: Any, plan: Any) -> str:
         lines.append(f"  link: SAMPLE-to-COMMAND latency median {fmt(lat.get('median'))} ms, p99 {fmt(lat.get('p99'))} ms, "
                      f"max {fmt(lat.get('max'))} ms; sample gaps {lk.get('sample_gaps')}, crc errors "
                      f"{lk.get('crc_errors')}, dropped frames {lk.get('dropped_frames')}")
+    if res.cut:
+        c = res.cut
+        rest = f"; not run: {', '.join(c['not_run'])}" if c["not_run"] else ""
+        lines.append(f"  CUT by {c['by']} at t = {c['t']:.3f} s in atom {c['atom']}, "
+                     f"{c['atom_elapsed_s']:.3f} s into it{rest}")
     if res.fault:
         f = res.fault
         lines.append(f"  FAULT [{f['kind']}] at t = {f['t']:.3f} s in mode {f['mode']}: {f['message']}")
@@ -159,7 +171,13 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
             print(f"dmdl run: error: --plot: {exc}", file=sys.stderr)
             return EXIT_USAGE
     try:
-        result = check_file(args.script)
+        # a rig's command delay (one sample) is part of what the holds are verified on
+        delay = 0
+        if args.device:
+            from dmdl.io.rig import RigBackend
+
+            delay = RigBackend.input_delay_samples
+        result = check_file(args.script, delay_samples=delay)
     except ScriptFileError as exc:
         print(f"dmdl run: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -214,7 +232,7 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
     if log is not None:
         res.extra["log"] = {"path": str(args.log), "rows": log.rows, "bytes": log.bytes_written,
                             "truncated_at": log.truncated_at}
-    code = {"completed": EXIT_OK, "faulted": EXIT_FAULT, "aborted": EXIT_INTERRUPTED}[res.status]
+    code = {"completed": EXIT_OK, "cut": EXIT_CUT, "faulted": EXIT_FAULT, "aborted": EXIT_INTERRUPTED}[res.status]
     if plot_file is not None and history is not None:
         try:
             from dmdl.automaton.plot import plot_run
