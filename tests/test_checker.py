@@ -56,7 +56,7 @@ RELATED_KEYS = {"file", "line", "column", "end_line", "end_column", "message"}
 TEXT_SUBPROCESS_SAMPLE = {
     "syntax_missing_with.chor", "syntax_unclosed_bracket.chor", "unicode_homoglyph.chor", "comment_only.chor",
     "unknown_plant.chor", "bad_bound_negative.chor", "wrong_dimension_rate.chor", "not_stationary.chor",
-    "not_stabilisable.chor", "empty_region.chor", "design_failed.chor", "unknown_name_trigger.chor",
+    "not_stabilisable.chor", "empty_region.chor", "bound_exceeded.chor", "unknown_name_trigger.chor",
     "chain_break.chor", "start_mismatch.chor", "repeat_not_closed.chor", "guard_wrong_point.chor",
     "recursive_choreography.chor", "never_ends.chor",
 }
@@ -172,10 +172,13 @@ def test_invalid_scripts_cover_the_error_classes() -> None:
     required = {
         "unknown-plant", "unknown-parameter", "unknown-state", "unknown-point", "unknown-atom",
         "unknown-controller", "wrong-controller", "duplicate-point", "duplicate-atom", "wrong-dimension",
-        "bad-bound", "not-stationary", "not-stabilisable", "design-failed", "empty-region", "chain-break",
+        "bad-bound", "not-stationary", "not-stabilising", "empty-region", "chain-break",
         "start-mismatch", "repeat-not-closed", "guard-wrong-point", "roa-not-hold", "move-never-ends",
         "never-ends", "recursive-choreography", "zero-turns", "bad-duration", "no-plant",
         "unexpected-character",
+        # soundness: the sampled loop, turns, what a controller serves, the nominal simulation
+        "unstable-sampled", "cannot-turn", "bound-exceeded", "orbit-not-point", "run-outlasts-string",
+        "fails-nominal",
     }
     assert required <= codes, sorted(required - codes)
     # unknown-parameter on the plant and on a controller; wrong-dimension of `for` and of `rate`
@@ -250,7 +253,7 @@ def test_not_stabilisable_pole_is_the_models(capsys: pytest.CaptureFixture[str])
     from dmdl.plants import load
 
     _, doc = json_in_process(SCRIPTS / "invalid" / "not_stabilisable.chor", capsys)
-    (err,) = [e for e in doc["errors"] if e["code"] == "not-stabilisable"]
+    (err,) = [e for e in doc["errors"] if e["code"] == "not-stabilising"]
     m = re.search(r"pole at ([-+]?[\d.]+)([-+][\d.]+)j", err["message"])
     assert m, err["message"]
     reported = complex(float(m.group(1)), float(m.group(2)))

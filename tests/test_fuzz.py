@@ -72,7 +72,8 @@ def test_unit_with_a_huge_exponent_is_bad_unit(tmp_path: Path, unit: str) -> Non
 
 
 def test_units_up_to_the_limit_are_fine(tmp_path: Path) -> None:
-    proc = check(tmp_path, "plant rotary_pendulum\n  input |u| <= 1e-30 rad/ms^12\n  rate 1e-6 ms^-1\n")
+    # exponents of 12 (the limit), in a bound that still has the input's dimension, rad/s^2
+    proc = check(tmp_path, "plant rotary_pendulum\n  input |u| <= 1e-30 rad*ms^10/ms^12\n  rate 1e-6 ms^-1\n")
     assert proc.returncode == 0, proc.stderr
 
 

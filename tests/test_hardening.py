@@ -61,18 +61,35 @@ def test_a_constant_part_of_a_trigger_that_is_not_finite_is_a_check_error(tmp_pa
 ])
 def test_a_trigger_undefined_at_run_time_is_a_clean_fault(tmp_path, trigger, words):
     script = variant(tmp_path, "t", *settle_until(trigger))
-    log = tmp_path / "run.csv"
-    proc = dmdl("run", str(script), "--json", "--log", str(log))
-    assert proc.returncode == 3, proc.stderr
-    res = json.loads(proc.stdout)
+    # the checker's nominal simulation meets the fault first: refused, located, nothing run
+    proc = dmdl("run", str(script))
+    assert proc.returncode == 1, proc.stderr
+    assert "error[fails-nominal]" in proc.stderr and "(trigger)" in proc.stderr and words in proc.stderr
+    assert "internal error" not in proc.stderr
+    # the executor's own handling, on the plan the checker would have built
+    res, rows = run_unsimulated(script, tmp_path / "run.csv")
     assert res["status"] == "faulted" and res["fault"]["kind"] == "trigger"
     assert "a trigger of atom 'settle'" in res["fault"]["message"] and words in res["fault"]["message"]
     assert res["max_abs_u"] <= 20.0
-    rows = read_csv(log)
     # the log is complete up to the fault: one row per sample taken before it
     assert len(rows) == res["samples"]
     assert all(float(r["t"]) < res["fault"]["t"] + 1e-9 for r in rows[-1:])
-    assert "internal error" not in proc.stderr
+
+
+def run_unsimulated(script, log_path):
+    """Check ``script`` without the nominal simulation pass and run its plan with a CSV log."""
+    from dmdl.automaton.executor import Executor
+    from dmdl.checker import check_script
+    from dmdl.io.log import RunLog
+    from dmdl.parser import parse
+    from dmdl.plants.sim import SimBackend
+
+    r = check_script(parse(script.read_text(), str(script)), simulate=False)
+    assert r.ok and r.plan is not None, r.render()
+    plan = r.plan
+    log = RunLog(log_path, list(plan.plant.state_names), list(plan.plant.input_names))
+    res = Executor(plan, SimBackend(plan.plant, plan.rate_hz, u_max=plan.u_max), log=log).run()
+    return res.to_dict(), read_csv(log_path)
 
 
 def test_a_bound_whose_square_underflows_is_an_empty_region(tmp_path):
@@ -102,9 +119,10 @@ def test_a_stiff_plant_faults_naming_its_stiffness(tmp_path):
     script = tmp_path / "stiff.chor"
     script.write_text("plant pendulum(damping = 1e9)\n  input |u| <= 100\n  rate 200 Hz\n  start at {x: 0.5}\n"
                       "atom a = affine(u = [1]) for 2 s\nrun a\n")
-    proc = dmdl("run", str(script), "--json", timeout=120)
-    assert proc.returncode == 3, proc.stderr
-    res = json.loads(proc.stdout)
+    proc = dmdl("run", str(script), timeout=120)
+    assert proc.returncode == 1 and "error[fails-nominal]" in proc.stderr, proc.stderr
+    assert "too stiff to simulate" in proc.stderr and "|lambda| = 1e+09" in proc.stderr
+    res, _rows = run_unsimulated(script, tmp_path / "run.csv")
     assert res["fault"]["kind"] == "plant" and res["samples"] <= 1
     assert "too stiff to simulate" in res["fault"]["message"] and "|lambda| = 1e+09" in res["fault"]["message"]
 

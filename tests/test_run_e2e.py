@@ -93,7 +93,8 @@ def test_double_pendulum_holds_each_equilibrium(tmp_path, name, point):
     s, rows, proc = run_json(f"double_{name}.chor", tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert s["status"] == "completed"
-    assert abs(float(rows[0]["theta2"]) - point[0]) == pytest.approx(0.05)  # the start: 0.05 rad off
+    # the start: 0.05 rad off (up-up: 0.03, since 0.05 is outside its hold's region L)
+    assert abs(float(rows[0]["theta2"]) - point[0]) == pytest.approx(0.03 if name == "uu" else 0.05)
     assert abs(wrap(s["final_state"]["theta2"] - point[0])) < 0.02
     assert abs(wrap(s["final_state"]["theta3"] - point[1])) < 0.02
     check_bound(s, rows, 50.0)
@@ -199,10 +200,11 @@ def test_exit_codes_and_usage(tmp_path):
 def test_until_truncates_and_jsonl_log_has_transitions(tmp_path):
     log = tmp_path / "run.jsonl"
     p = dmdl("run", str(SCRIPTS / "torus.chor"), "--until", "3", "--json", "--log", str(log))
-    assert p.returncode == 0
+    assert p.returncode == 4  # --until stops the string in its third atom: cut, not completed
     import json
 
     s = json.loads(p.stdout)
+    assert s["status"] == "cut" and s["cut"]["atom"] == "diag"
     assert s["duration_s"] == pytest.approx(3.0)
     recs = [json.loads(line) for line in log.read_text().splitlines()]
     samples = [r for r in recs if r["type"] == "sample"]
@@ -251,11 +253,18 @@ atom a = hold origin with lqr() until t >= 0
 atom b = hold origin with lqr() until t >= 0
 run repeat 50 (a, b)
 """)
-    p = dmdl("run", str(f), "--json")
-    import json
+    # the checker's nominal simulation sees the Zeno string and refuses it before anything moves
+    p = dmdl("run", str(f))
+    assert p.returncode == 1 and "fails-nominal" in p.stderr and "(zeno)" in p.stderr, p.stderr
+    # the executor's own fault, on the plan the checker would otherwise have built
+    from dmdl.automaton.executor import run_plan
+    from dmdl.checker import check_script
+    from dmdl.parser import parse
 
-    s = json.loads(p.stdout)
-    assert p.returncode == 3
-    assert s["fault"]["kind"] == "zeno"
+    r = check_script(parse(f.read_text(), str(f)), simulate=False)
+    assert r.ok and r.plan is not None, r.render()
+    res = run_plan(r.plan)
+    s = res.to_dict()
+    assert s["status"] == "faulted" and s["fault"]["kind"] == "zeno"
     assert "without time passing" in s["fault"]["message"] and s["fault"]["guard"] == "until t >= 0"
     assert s["fault"]["mode"] in ("a", "b") and s["duration_s"] == 0.0

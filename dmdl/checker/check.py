@@ -21,7 +21,7 @@ The rule is what makes DMDL context sensitive (thesis Section 2.2, Def. 2.2.1/2.
 
 from __future__ import annotations
 
-__all__ = ["CheckResult", "check_source", "check_file", "check_bytes", "check_script", "check_fragment",
+__all__ = ["CheckResult", "check_source", "check_file", "check_bytes", "check_script",
            "ScriptFileError", "DECLARATION_KEYWORDS"]
 
 import math
@@ -34,9 +34,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmdl.automaton import guards as G
-from dmdl.automaton.plan import AtomPlan, Plan
+from dmdl.automaton.plan import DEFAULT_ATOM_LIMIT_S, AtomPlan, Plan
 from dmdl.checker.runtime import CompileError, RuntimeNames, compile_expr, defined
 from dmdl.control import library
+from dmdl.control.certify import CertifiedRegion
 from dmdl.errors import DmdlError, did_you_mean, plural
 from dmdl.parser import ast
 from dmdl.parser.diagnostics import Diagnostic, ScriptErrors
@@ -54,7 +55,27 @@ MAX_DESIGNS = 1_000  # distinct model computations (point stationarity, designs)
 #: what numerics raise on a model or weights far out of range (m2l2 = -1e308, Q of 1e308): each
 #: becomes a located design error, never a crash
 NUMERIC_ERRORS = (np.linalg.LinAlgError, ArithmeticError, ValueError)
-STATIONARY_TOL = 1e-6
+#: The one tolerance on points, in the state's own units (rad, rad/s...), angles compared
+#: wrapped: two points closer than this (max-norm of the wrapped difference) are the same
+#: point, and a point is stationary when it is this close to stationary to first order (its
+#: smallest residual |f(x, u)| is at most STATE_TOL * max(1, ||A||), A the Jacobian there).
+#: Neither loosens as a coordinate grows: x = 1000000.25 is judged like x = 0.25.
+STATE_TOL = 1e-6
+STATIONARY_TOL = STATE_TOL  # (the former name)
+#: how far a start state may be from the point where a first atom without a region (a move,
+#: a turn) begins: not proven, a convention (docs/language.md, "What `dmdl check` guarantees")
+START_RADIUS = 0.25
+#: hints for the design errors dmdl/control raises, by code
+_DESIGN_HINTS = {
+    "unstable-sampled": "raise the script's `rate`, or design the hold on the sampled loop with `dlqr(...)`",
+    "not-stabilisable": "choose another point or controller: the linearisation cannot be stabilised there",
+    "not-stabilising": "the gain does not stabilise the point: change it, or use lqr(...)",
+    "wrong-shape": "the parameters of {cname} and their shapes: `dmdl controllers {cname}`",
+    "bad-parameter": "the parameters of {cname} and their ranges: `dmdl controllers {cname}`",
+    "bound-exceeded": "lower the parameter named, or raise the input bound",
+    "cannot-turn": "turn at a stable equilibrium, where the link rests (down): `dmdl controllers {cname}`",
+    "wrong-plant": "what each controller serves: `dmdl controllers`",
+}
 
 
 @dataclass
@@ -145,6 +166,9 @@ class _Checker:
         self.script_atom_names: set[str] = {a.name.id for a in script.atoms}
         # where the string being checked starts (set by check_script; None: not known)
         self.start_point: str | None = None
+        # samples between measuring and applying a command (the rig's 1; simulation 0)
+        self.delay_samples = 0
+        self.live = False  # checking a REPL fragment against where the plant is now
         # what the last checked string resolved to: its atom uses and the final winding
         self.resolved: list[dict[str, Any]] = []
         self.final_winding: list[int] | None = None
@@ -249,9 +273,13 @@ class _Checker:
             if not v.is_scalar:
                 self.error("wrong-shape", f"expected one number for the bound of {iname}, got {v.describe()}", ib.bound.span)
                 continue
-            if v.dim.time > 0:
-                self.error("wrong-dimension", f"expected an input bound in plant units, got {v.describe()}",
-                           ib.bound.span, "the input is the motor acceleration: write e.g. `20 rad/s^2` or a plain number")
+            want = cls.input_dimension
+            dim = (v.dim.time, v.dim.angle)
+            if dim != (0, 0) and dim != want:
+                # the bound has the dimension of the input: 20 Hz, 20 rad/s or 20 deg is not an
+                # acceleration, and 20 deg would silently become 0.349
+                self.error("wrong-dimension", f"expected an input bound {_dimension_words(want)}, got "
+                           f"{v.describe()}", ib.bound.span, _bound_hint(cls, iname, want))
                 continue
             if not (v.data > 0) or not math.isfinite(v.data):
                 self.error("bad-bound", f"the input bound must be > 0, got {v.data:g}", ib.bound.span,
@@ -355,7 +383,7 @@ class _Checker:
                            "are the point's coordinates and the plant's parameters in range?")
                 self.rejected_points.add(name)
                 continue
-            if r > STATIONARY_TOL * (1 + float(np.linalg.norm(x))):
+            if r > self._stationary_tol(x, u):
                 near = min(plant.equilibria.items(), key=lambda kv: float(np.linalg.norm(plant.difference(x, kv[1]))),
                            default=None)
                 hint = f"the nearest equilibrium of {plant.name} is {near[0]} = {_fmt_state(plant, near[1])}" if near else None
@@ -517,28 +545,36 @@ class _Checker:
             self._unknown("controller", cname, call.name.span, library.CONTROLLERS)
             info.ok = False
             return
-        if info.kind not in cspec.kinds:
-            fits = [c.name for c in library.CONTROLLERS.values() if info.kind in c.kinds]
-            self.error("wrong-controller", f"{cname} cannot serve a {info.kind} atom (it serves "
-                       f"{', '.join(sorted(cspec.kinds))})", call.name.span,
-                       f"controllers for {info.kind}: {', '.join(fits)}")
+        src = self.points[info.source] if info.source else None
+        tgt = self.points[info.target] if info.target else None
+
+        def request(params: dict[str, Any]) -> library.DesignRequest:
+            r = library.DesignRequest(
+                plant=plant, kind=info.kind,
+                source=src.state if src else np.zeros(plant.n_states),
+                target=tgt.state if tgt else np.zeros(plant.n_states),
+                u_max=plant.u_max, rate_hz=self.rate, params=params, turns=info.turns,
+                u_eq=tgt.u_eq if tgt else None, delay_samples=self.delay_samples,
+            )
+            if tgt is not None and tgt.kind == "orbit" and tgt.orbit is not None:
+                r.params.setdefault("orbit", tgt.orbit)
+            return r
+
+        why: str | None = None
+        if info.kind not in cspec.kinds or (cspec.plants is not None and plant.name not in cspec.plants):
+            why = cspec.refuses(request({}))  # the kind and the plant: no points needed
+        elif info.ok:
+            why = self._refuses(cspec, request({}))  # the move itself, between its points
+        if why is not None:
+            self.error("wrong-controller", f"{info.kind} {info.name}: {cname} cannot serve it: {why}",
+                       call.name.span, self._serving_hint(info, request))
             info.ok = False
             return
         params = self._controller_params(call, cspec)
         if params is None or not info.ok:
             info.ok = False
             return
-        src = self.points[info.source] if info.source else None
-        tgt = self.points[info.target] if info.target else None
-        req = library.DesignRequest(
-            plant=plant, kind=info.kind,
-            source=src.state if src else np.zeros(plant.n_states),
-            target=tgt.state if tgt else np.zeros(plant.n_states),
-            u_max=plant.u_max, rate_hz=self.rate, params=params, turns=info.turns,
-            u_eq=tgt.u_eq if tgt else None,
-        )
-        if tgt is not None and tgt.kind == "orbit" and tgt.orbit is not None:
-            req.params.setdefault("orbit", tgt.orbit)
+        req = request(params)
         key = _design_key(cname, req)
         if not self._budget(key if key is not None else ("design", id(info)), call.span):
             info.ok = False
@@ -546,17 +582,21 @@ class _Checker:
         try:
             info.design = self._designed(cname, req, key)
         except DmdlError as exc:
+            # the error says what it is (exc.code) and which parameter is at fault (exc.param):
+            # point at that parameter's value when the script gives it, else at the call
             msg = str(exc)
-            pname = msg.split(":", 1)[0].strip()
-            kw = call.kwarg(pname) if pname.isidentifier() else None
+            code = exc.code if exc.code != "error" else "design-failed"
+            kw = call.kwarg(exc.param) if exc.param else None
             if kw is not None:
-                # a parameter that does not fit the plant (a Q of the wrong size...): point at it
-                self.error("wrong-shape" if "shape" in msg or "expected a" in msg and "x" in msg else "bad-parameter",
-                           f"{cname}: {msg}", kw.value.span)
+                self.error(code, f"{cname}: {msg}", kw.value.span, _design_hint(code, cname))
             else:
-                code = "not-stabilisable" if "stabilis" in msg else "design-failed"
-                self.error(code, f"{info.kind} {info.name}: {msg}", call.span,
-                           "choose another point or controller, or other weights" if info.kind == "hold" else None)
+                where = f"{info.kind} {info.name}"
+                hint = _design_hint(code, cname)
+                if exc.param and exc.param in plant.params:
+                    where += f" (plant parameter {exc.param} = {plant.params[exc.param]:g})"
+                    hint = f"the plant's parameters and their defaults: `dmdl plants {plant.name}`"
+                self.error(code, f"{where}: {msg}", call.span, hint or (
+                    "choose another point or controller, or other weights" if info.kind == "hold" else None))
             info.ok = False
             return
         except NUMERIC_ERRORS as exc:  # (after DmdlError: a ParameterError is a ValueError too)
@@ -577,6 +617,28 @@ class _Checker:
             self.error("empty-region", f"hold {info.name}: the region of attraction under |u| <= "
                        f"{_fmt_bound(plant.u_max)} is empty ({why})", call.span, hint)
             info.ok = False
+
+    def _refuses(self, cspec: library.ControllerSpec, req: library.DesignRequest) -> str | None:
+        try:
+            return cspec.refuses(req)
+        except (DmdlError, *NUMERIC_ERRORS) as exc:  # a predicate that cannot judge this plant
+            return str(exc)
+
+    def _serving_hint(self, info: AtomInfo, request: Callable[[dict[str, Any]], library.DesignRequest]) -> str:
+        """The controllers that can serve this atom, judged by each one's own predicate (so a
+        hint never names a controller that would then refuse), or where to look."""
+        plant = self.plant
+        assert plant is not None
+        if info.source is not None and info.target is not None:
+            fits = [c.name for c in library.CONTROLLERS.values() if self._refuses(c, request({})) is None]
+        else:
+            fits = [c.name for c in library.CONTROLLERS.values() if info.kind in c.kinds
+                    and (c.plants is None or plant.name in c.plants)]
+        what = f"{info.kind} {info.source} -> {info.target}" if info.kind == "move" else f"{info.kind}"
+        if fits:
+            return f"controllers that can make this {what} on {plant.name}: {', '.join(fits)}"
+        return (f"no controller of dmdl makes this {what} on {plant.name}; `dmdl controllers` lists the "
+                "plants and moves each one serves")
 
     def _triggers(self, info: AtomInfo) -> None:
         a = info.decl
@@ -661,6 +723,13 @@ class _Checker:
                 if p is None:
                     self._unknown("point", t.point.id, t.point.span, self.points)
                     return None
+                if p.kind == "orbit":
+                    # the distance to an orbit is not the distance to the point it goes around
+                    self.error("orbit-not-point", f"near {t.point.id}: {t.point.id} is a periodic orbit, not a "
+                               "point; `near` measures the distance to a point", t.point.span,
+                               "end on the orbit's states instead, e.g. `until abs(wrap(theta3)) <= 0.3 and "
+                               "abs(theta3_dot) >= 2`")
+                    return None
                 r = self.convert(t.radius, Value.as_number)
                 if r is None:
                     return None
@@ -707,7 +776,7 @@ class _Checker:
         if pa is None or pb is None or pa.kind == "orbit" or pb.kind == "orbit":
             return False
         assert self.plant is not None
-        return bool(np.max(np.abs(self.plant.difference(pa.state, pb.state))) < 1e-9)
+        return bool(np.max(np.abs(self.plant.difference(pa.state, pb.state))) <= STATE_TOL)
 
     def expand(self, items: tuple[ast.Item, ...], stack: tuple[str, ...], out: list[tuple[AtomInfo, ast.Node, float | None]],
                outer_duration: float | None = None) -> bool:
@@ -802,6 +871,24 @@ class _Checker:
                 ok = False
         return ok
 
+    def first_constraining(self, items: tuple[ast.Item, ...]) -> AtomInfo | None:
+        """The first atom use of ``items`` with a point of its own (not a context-free affine
+        atom), expanded item by item and only looking: errors are reported by the real pass."""
+        n_diags, n_dropped, n_expanded = len(self.diags), self.dropped, self.expanded
+        try:
+            for it in items:
+                uses: list[tuple[AtomInfo, ast.Node, float | None]] = []
+                self.expand((it,), (), uses)
+                for a, _node, _dur in uses:
+                    if a.kind == "unknown":
+                        return None
+                    if a.source is not None:
+                        return a
+            return None
+        finally:
+            del self.diags[n_diags:]
+            self.dropped, self.expanded = n_dropped, n_expanded
+
     # -- memoised physics, within a budget ---------------------------------------------------
 
     def _budget(self, key: Any, span: ast.Span) -> bool:
@@ -821,11 +908,20 @@ class _Checker:
         return True
 
     def _stationary(self, x: NDArray) -> tuple[float, NDArray]:
+        """The smallest residual and its input at ``x``, evaluated with the angles wrapped (the
+        model is periodic in them; 1e5 rad would cost the residual its digits)."""
         key = x.tobytes()
         if key not in self._residuals:
             assert self.plant is not None
-            self._residuals[key] = self.plant.stationary_residual(x)
+            self._residuals[key] = self.plant.stationary_residual(self.plant.wrap(x))
         return self._residuals[key]
+
+    def _stationary_tol(self, x: NDArray, u: NDArray) -> float:
+        """The residual allowed at ``x``: :data:`STATE_TOL` carried to ``f`` by the Jacobian."""
+        assert self.plant is not None
+        A, _ = self.plant.linearize(self.plant.wrap(x), u)
+        scale = float(np.linalg.norm(A, 2)) if np.all(np.isfinite(A)) else math.inf
+        return STATE_TOL * max(1.0, scale)
 
     def _designed(self, cname: str, req: library.DesignRequest, key: Any) -> library.Design:
         """``library.design(cname, req)``, checked finite; an identical request (``key``) is
@@ -882,7 +978,12 @@ class _Checker:
                 key = (here, a.name, id(node))
                 if key not in reported:
                     reported.add(key)
-                    if prev is None:
+                    if prev is None and self.live:
+                        # a live fragment: the plant is somewhere now, it does not start
+                        self.error("start-mismatch",
+                                   f"the plant is at {here} now, but the fragment's first atom, {a.name}, "
+                                   f"begins at {a.source}", node.span, self._bridge_hint(here, a.source))
+                    elif prev is None:
                         self.error("start-mismatch",
                                    f"the plant starts at {here} but the first atom, {a.name}, begins at {a.source}",
                                    node.span, self._bridge_hint(here, a.source),
@@ -946,9 +1047,34 @@ def _offset(i: int, v: float) -> Callable[[G.GuardContext], float]:
     return lambda c: float(c.x[i] - v)
 
 
-def _region_invariant(region: library.Region, name: str) -> Callable[[], G.Guard]:
+def _region_invariant(region: library.Region | CertifiedRegion, name: str) -> Callable[[], G.Guard]:
     """A factory of the hold's invariant: stay in its region of attraction."""
-    return lambda: G.Level(lambda ctx: region.guard_margin(ctx.x), f"the region of attraction L({name})")
+    what = f"the certified region of attraction of {name}" if isinstance(region, CertifiedRegion) \
+        else f"the region of attraction L({name})"
+    return lambda: G.Level(lambda ctx: region.guard_margin(ctx.x), what)
+
+
+def _design_hint(code: str, cname: str) -> str | None:
+    hint = _DESIGN_HINTS.get(code)
+    return None if hint is None else hint.format(cname=cname)
+
+
+def _dimension_words(want: tuple[int, int] | None) -> str:
+    from dmdl.parser.units import Dimension
+
+    if want is None:
+        return "as a plain number (the model is normalised)"
+    return f"in {Dimension(*want).unit()} or a plain number"
+
+
+def _bound_hint(cls: type[Plant], iname: str, want: tuple[int, int] | None) -> str:
+    from dmdl.parser.units import Dimension
+
+    default = cls.default_u_max[cls.input_names.index(iname)]
+    if want is None:
+        return f"{cls.name}'s input {iname} is normalised: write e.g. `|{iname}| <= {default:g}`"
+    return f"{cls.name}'s input {iname} is in {Dimension(*want).unit()}: write e.g. " \
+           f"`|{iname}| <= {default:g} {Dimension(*want).unit()}`"
 
 
 def _model_not_finite(plant: Plant) -> str | None:
@@ -978,7 +1104,8 @@ def _design_key(cname: str, req: library.DesignRequest) -> tuple[Any, ...] | Non
             return None
     u_eq = None if req.u_eq is None else np.asarray(req.u_eq, dtype=float).tobytes()
     return (cname, req.kind, np.asarray(req.source, dtype=float).tobytes(),
-            np.asarray(req.target, dtype=float).tobytes(), u_eq, req.rate_hz, req.turns, tuple(parts))
+            np.asarray(req.target, dtype=float).tobytes(), u_eq, req.rate_hz, req.turns, req.delay_samples,
+            tuple(parts))
 
 
 def _check_design(d: library.Design) -> None:
@@ -1014,19 +1141,23 @@ def _source_text(source: str, span: ast.Span) -> str:
 
 
 def check_script(script: ast.Script, *, start: str | None = None, x0_override: NDArray | None = None,
-                 live: bool = False) -> CheckResult:
+                 live: bool = False, delay_samples: int = 0, simulate: bool = True) -> CheckResult:
     """Check a parsed script; see the module docstring for the passes.
 
     ``start`` and ``x0_override`` replace the plant's declared start (the REPL checks a fragment
     against where the plant is now: the point it holds, and its measured state).  ``live``: the
     string may end on an open-ended hold (the REPL keeps it running until the next fragment).
+    ``delay_samples``: the backend applies each command that many samples late (the rig: 1);
+    every hold is verified on that sampled loop.  ``simulate=False`` skips the last pass, the
+    nominal simulation (:mod:`dmdl.checker.nominal`): for tests of the executor's own faults.
 
     Never raises: a failure inside the checker (a bug) is one ``internal-error`` diagnostic,
     located at the plant declaration, so that ``dmdl check --json`` still prints its result.
     """
     try:
         with np.errstate(all="ignore"):  # what overflows is reported where it matters, not warned
-            return _check_script(script, start=start, x0_override=x0_override, live=live)
+            return _check_script(script, start=start, x0_override=x0_override, live=live,
+                                 delay_samples=delay_samples, simulate=simulate)
     except ScriptErrors as exc:  # located already (an expression evaluated deep in a design)
         return CheckResult(False, list(exc.diagnostics)[:MAX_KEPT], script.source, script.filename,
                            script=script)
@@ -1039,8 +1170,10 @@ def check_script(script: ast.Script, *, start: str | None = None, x0_override: N
 
 
 def _check_script(script: ast.Script, *, start: str | None, x0_override: NDArray | None,
-                  live: bool) -> CheckResult:
+                  live: bool, delay_samples: int = 0, simulate: bool = True) -> CheckResult:
     c = _Checker(script)
+    c.live = live
+    c.delay_samples = delay_samples
     c.check_plant()
     result = CheckResult(False, c.diags, script.source, script.filename, script=script)
     if c.plant is None:
@@ -1081,20 +1214,28 @@ def _check_script(script: ast.Script, *, start: str | None, x0_override: NDArray
     # the start state: match it to the first atom's source point
     run = script.run
     if run is not None and x0 is not None and start_name is None and start is None:
-        first_uses: list[tuple[AtomInfo, ast.Node, float | None]] = []
-        n_diags, n_dropped = len(c.diags), c.dropped
-        c.expand(run.items[:1], (), first_uses)
-        del c.diags[n_diags:]  # only looking: the run line is checked (and reported) below
-        c.dropped = n_dropped
-        if first_uses and first_uses[0][0].source:
-            a0 = first_uses[0][0]
+        # the start state is matched to the first atom that constrains it (a context-free
+        # affine atom does not: the rule passes through it, so the next one must fit the start)
+        a0 = c.first_constraining(run.items)
+        if a0 is not None:
             assert a0.source is not None
             p0 = c.points[a0.source]
             region = a0.design.region if a0.design else None
-            inside = bool(region.contains(x0)) if region is not None else False
+            linear = getattr(region, "linear", region)
+            # inside the certified region: proven; inside L only: accepted, and the nominal
+            # simulation (which starts there) must show the hold catching it
+            inside = region is not None and linear is not None and (bool(region.contains(x0))
+                                                                    or bool(linear.contains(x0)))
             dist = float(np.linalg.norm(plant.difference(x0, p0.state)))
-            if inside or dist <= 0.25:
+            if inside or (dist <= START_RADIUS and region is None):
                 start_name = a0.source
+            elif region is not None:
+                # a hold catches only what its region holds: 0.03 rad from up with |u| <= 0.5
+                # is outside it, and the link falls
+                c.error("start-mismatch", f"the start state is outside the region of attraction of {a0.name}, "
+                        f"the first atom (the state is {dist:.3g} from {a0.source}; `dmdl check --json` "
+                        "describes the region)", pdecl.start.span,  # type: ignore[union-attr]
+                        f"start at {a0.source}, or nearer to it; a larger input bound widens the region")
             else:
                 c.error("start-mismatch", f"the start state is {dist:.3g} away from {a0.source}, where the first "
                         f"atom {a0.name} begins (and outside its region of attraction)", pdecl.start.span,  # type: ignore[union-attr]
@@ -1102,12 +1243,8 @@ def _check_script(script: ast.Script, *, start: str | None, x0_override: NDArray
     if x0 is None and start_name is None:
         first = None
         if run is not None:
-            tmp: list[tuple[AtomInfo, ast.Node, float | None]] = []
-            n_diags, n_dropped = len(c.diags), c.dropped
-            c.expand(run.items[:1], (), tmp)
-            del c.diags[n_diags:]
-            c.dropped = n_dropped
-            first = tmp[0][0].source if tmp else None
+            a_first = c.first_constraining(run.items)
+            first = a_first.source if a_first is not None else None
         if first is not None:
             start_name, x0 = first, c.points[first].state.copy()
         else:
@@ -1151,8 +1288,97 @@ def _check_script(script: ast.Script, *, start: str | None, x0_override: NDArray
     result.ok = not errors and not c.dropped
     result.info = {"rate_hz": c.rate, "start": start_name, "winding": c.final_winding}
     if result.ok and uses and x0 is not None:
-        result.plan = _plan(c, uses, x0, total, start_name or "", script.filename)
+        plan = _plan(c, uses, x0, total, start_name or "", script.filename)
+        if not live:
+            static = _outlasts(c, uses, total, run)
+            found = [static] if static is not None else _nominal(c, plan, uses) if simulate else []
+            result.diagnostics.extend(found)
+            if any(d.severity == "error" for d in found):
+                result.ok = False
+            else:
+                result.plan = plan
+        else:
+            result.plan = plan
     return result
+
+
+def run_for_cuts(out: Any, plan: Plan) -> bool:
+    """Whether the run's own ``for`` (not the checker's budget) cut the nominal string."""
+    return plan.duration is not None and out.simulated_to >= plan.duration - 1e-9
+
+
+def _outlasts(c: _Checker, uses: list[tuple[AtomInfo, ast.Node, float | None]], total: float | None,
+              run: ast.RunDecl | None) -> Diagnostic | None:
+    """A run line `for T` longer than a string of fixed durations: it would fault ``no-atom``
+    when the string ends, by construction (``run east, north for 10 s`` with 1 s atoms)."""
+    if total is None or run is None or run.duration is None:
+        return None
+    fixed = 0.0
+    for a, _node, dur in uses:
+        d = dur if dur is not None else a.duration
+        if d is None or a.make_until is not None:
+            return None  # an open end (a hold the run's `for` ends) or a guard: not fixed
+        fixed += d
+    if fixed < total - 1e-9:
+        return Diagnostic("run-outlasts-string", f"the run lasts {total:g} s, but its string ends by itself at "
+                          f"{fixed:g} s, and nothing would run after it", run.duration.span,
+                          f"write `for {fixed:g} s` or drop it, or end the string on a hold without a duration "
+                          "(the run's `for` ends it)")
+    return None
+
+
+def _nominal(c: _Checker, plan: Plan, uses: list[tuple[AtomInfo, ast.Node, float | None]]) -> list[Diagnostic]:
+    """The nominal simulation pass (:mod:`dmdl.checker.nominal`): a fault of the string on the
+    model itself, or the run's own `for` cutting it, is an error at the atom use it happened in;
+    otherwise each guarded move, turn and circle gets its limit from when it ended.  A guarded
+    atom the budget cut before it ended is a warning: its limit is the documented default."""
+    from dmdl.checker import nominal
+
+    try:
+        out = nominal.simulate(plan)
+    except (DmdlError, *NUMERIC_ERRORS) as exc:  # the simulation could not run: say so, do not pass
+        return [Diagnostic("fails-nominal", f"the nominal simulation of the run could not be carried out: {exc}",
+                           c.script.run.span if c.script.run else c.script.plant.span)]
+    d = _nominal_error(c, plan, uses, out)
+    if d is not None:
+        return [d]
+    k = len(out.uses) - 1
+    if out.status == "cut" and 0 <= k < len(uses) and out.uses[k][1] is None and plan.atoms[k].limit is not None \
+            and plan.atoms[k].limit_reason.startswith("the default"):
+        return [Diagnostic("not-shown-to-end", f"{plan.atoms[k].name} had not ended when the checker's nominal "
+                           f"simulation stopped at {out.simulated_to:g} s: it is limited to "
+                           f"{plan.atoms[k].limit:g} s ({plan.atoms[k].limit_reason})", uses[k][1].span,
+                           "give it a duration if it may take that long", severity="warning")]
+    return []
+
+
+def _nominal_error(c: _Checker, plan: Plan, uses: list[tuple[AtomInfo, ast.Node, float | None]],
+                   out: Any) -> Diagnostic | None:
+    if out.status == "cut" and out.cut is not None and run_for_cuts(out, plan):
+        k = len(out.uses) - 1
+        node = uses[k][1] if 0 <= k < len(uses) else (c.script.run or c.script.plant)
+        cut = out.cut
+        return Diagnostic("fails-nominal", f"in the nominal simulation from the start, the run's `for "
+                          f"{plan.duration:g} s` cuts the string at t = {float(cut['t']):.3f} s, in {cut['atom']}, "
+                          "before it finishes", node.span,
+                          "the atom's guard was not met in time: lengthen the run's `for`, or check the guard, "
+                          "the controller's parameters and the input bound")
+    if out.status != "faulted" or out.fault is None:
+        return None
+    k = out.fault_use()
+    f = out.fault
+    node = uses[k][1] if k is not None and k < len(uses) else (c.script.run or c.script.plant)
+    kind = f.get("kind")
+    hint = {
+        "never-ended": "its guard was never met on the model: check the guard, the controller's parameters "
+                       "and the input bound, or give the atom a duration (`... for 5 s`)",
+        "no-atom": "the string ends before the run's `for`: end it on a hold without a duration, or shorten `for`",
+        "never-caught": "the hold never caught the state: the atom before it does not bring the plant into its "
+                        "region (see `dmdl run --plot`)",
+        "left-region": "the state left the hold's certified region: the hold cannot keep it there on the model",
+    }.get(str(kind), "run it with `dmdl run --plot` to see the trajectory")
+    return Diagnostic("fails-nominal", f"in the nominal simulation from the start, the run faults "
+                      f"({kind}) at t = {float(f.get('t', 0.0)):.3f} s: {f.get('message')}", node.span, hint)
 
 
 def _plan(c: _Checker, uses: list[tuple[AtomInfo, ast.Node, float | None]], x0: NDArray, total: float | None,
@@ -1177,6 +1403,10 @@ def _plan(c: _Checker, uses: list[tuple[AtomInfo, ast.Node, float | None]], x0: 
             controller_name=call.name.id, region=region,
             point=c.points[a.target].state.copy() if a.target and a.kind == "hold" else None,
         ))
+        if a.kind in ("move", "turn", "circle") and atoms[-1].duration is None and a.make_until is not None:
+            # an end the checker can see: the default, until the nominal simulation measures one
+            atoms[-1].limit = DEFAULT_ATOM_LIMIT_S
+            atoms[-1].limit_reason = f"the default limit of {DEFAULT_ATOM_LIMIT_S:g} s"
     return Plan(plant=plant, rate_hz=c.rate, u_max=plant.u_max.copy(), x0=x0, atoms=atoms, duration=total,
                 start=start, filename=filename, energy=c.energy,
                 points={k: v.state for k, v in c.points.items() if v.kind != "orbit"})
@@ -1191,8 +1421,10 @@ class ScriptFileError(DmdlError, OSError):
     """The script file cannot be read (a usage error: exit 2)."""
 
 
-def check_file(path: str | Path) -> CheckResult:
-    """Read, parse and check a script file; an unreadable file raises :class:`ScriptFileError`."""
+def check_file(path: str | Path, *, delay_samples: int = 0) -> CheckResult:
+    """Read, parse and check a script file; an unreadable file raises :class:`ScriptFileError`.
+
+    ``delay_samples``: the backend's command delay in samples (the rig declares 1)."""
     from dmdl.parser.core import MAX_SCRIPT_BYTES
 
     name = str(path)
@@ -1203,10 +1435,10 @@ def check_file(path: str | Path) -> CheckResult:
         raise ScriptFileError(f"cannot read {name}: it is a directory") from None
     except OSError as exc:
         raise ScriptFileError(f"cannot read {name}: {exc.strerror or exc}") from None
-    return check_bytes(data, name)
+    return check_bytes(data, name, delay_samples=delay_samples)
 
 
-def check_bytes(data: bytes | str, filename: str) -> CheckResult:
+def check_bytes(data: bytes | str, filename: str, *, delay_samples: int = 0) -> CheckResult:
     """Parse and check script bytes (decoded as UTF-8) or text."""
     from dmdl.parser import parse
 
@@ -1222,38 +1454,7 @@ def check_bytes(data: bytes | str, filename: str) -> CheckResult:
                           + (f": {detail}" if detail else ""), ast.Span(filename, 1, 1, 1, 2, 0, 1),
                           "this is a bug in dmdl: please report it with the script")
         return CheckResult(False, [diag], "", filename)
-    return check_script(script)
+    return check_script(script, delay_samples=delay_samples)
 
 
 DECLARATION_KEYWORDS = ("atom", "point", "orbit", "choreography")
-
-
-def check_fragment(base: str, fragment: str, *, at: str | None, x: NDArray | None = None,
-                   filename: str = "<repl>") -> tuple[CheckResult, str]:
-    """Check a live fragment in the context of a script's declarations.
-
-    ``base`` is the script text (its ``run`` line, if any, is dropped); ``fragment`` is either
-    declarations (``atom pump = ...``) or a sequence to run (``pump, balance for 5 s``), checked
-    as a ``run`` line starting at point ``at`` from state ``x``.  Returns the result and the new
-    base text (with the fragment's declarations added, for the next fragment).
-    """
-    from dmdl.parser import parse
-
-    try:
-        script = parse(base, filename)
-        text = base
-        if script.run is not None:
-            sp = script.run.span
-            text = base[:sp.start_pos] + base[sp.end_pos:]
-    except ScriptErrors as exc:
-        return CheckResult(False, list(exc.diagnostics), base, filename), base
-    frag = fragment.strip()
-    is_decl = frag.split(None, 1)[0] in DECLARATION_KEYWORDS if frag else False
-    combined = text.rstrip("\n") + "\n" + (frag if is_decl else "run " + frag) + "\n"
-    try:
-        script = parse(combined, filename)
-    except ScriptErrors as exc:
-        return CheckResult(False, list(exc.diagnostics), combined, filename), base
-    result = check_script(script, start=at, x0_override=x, live=True)
-    new_base = combined if (is_decl and result.ok) else base
-    return result, new_base

@@ -19,15 +19,19 @@ HELP = """\
 Check a choreography script before anything moves: its syntax; its names (with did-you-mean),
 units and dimensions; the stationary-point rule of DMDL (each atom must begin at the
 stationary point where the previous one ended; angles compare modulo 2 pi, turns add to the
-winding number); and its physics on the plant model (points really stationary under the input
-bound, holds stabilisable, regions of attraction non-empty).  Every error is reported, each
-with file:line:column, the source line with a caret, and a hint.
+winding number); and its physics on the plant model: points really stationary under the input
+bound; every hold stable on its linearisation and on the sampled loop at the script's rate;
+each hold's region of attraction certified on the nonlinear, saturated, sampled loop; each
+controller serving the move it is asked to make; every atom able to end.  Every error is
+reported, each with file:line:column, the source line with a caret, and a hint.  What is
+proven and what is not: docs/language.md, "What `dmdl check` guarantees".
 
 examples:
   dmdl check scripts/swingup.chor
   dmdl check scripts/swingup.chor --json            machine-readable result
   dmdl check scripts/swingup.chor --automaton       the hybrid automaton's mode graph
   dmdl check scripts/swingup.chor --dot modes.dot   Graphviz (dot -Tpng modes.dot -o modes.png)
+  dmdl check scripts/rig_swingup.chor --delay 1     as the rig runs it: each command one sample late
 
 exit codes: 0 valid, 1 invalid (also a file that is not text, or larger than 1 MiB), 2 usage
 error or unreadable file.  At most 50 diagnostics are shown, then a count of the rest.
@@ -41,6 +45,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     p.add_argument("--automaton", action="store_true", help="print the mode graph of a valid script")
     p.add_argument("--dot", type=Path, metavar="PATH", help="write the mode graph as Graphviz to PATH")
+    p.add_argument("--delay", type=int, default=0, metavar="N", choices=range(0, 11),
+                   help="verify the holds for a backend that applies each command N samples late "
+                        "(the rig: 1; `dmdl run --device` checks with 1); default 0, the simulation")
     p.add_argument("--force", action="store_true",
                    help="let --dot replace a file that is not a DOT file dmdl wrote (never a symlink)")
     p.set_defaults(handler=run)
@@ -82,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
             return EXIT_USAGE
     try:
         with stdout_to_stderr(args.json):
-            result = check_file(args.script)
+            result = check_file(args.script, delay_samples=args.delay)
     except ScriptFileError as exc:
         if args.json:
             print(json.dumps({"ok": False, "errors": [{"file": str(args.script), "line": 0, "column": 0,

@@ -175,6 +175,11 @@ class RigBackend:
     last_sample : the last SAMPLE.
     """
 
+    #: the holds are verified with one sample of command delay: the device applies a COMMAND
+    #: a fraction of a millisecond after its SAMPLE, but a link's latency (the thesis's radio:
+    #: 10 ms at 50 Hz) can take up to a period, and one sample bounds it (`dmdl check --delay 1`)
+    input_delay_samples = 1
+
     def __init__(
         self,
         url: str,

@@ -66,6 +66,10 @@ class Plant:
     positive: ClassVar[frozenset[str]] = frozenset()
     param_doc: ClassVar[Mapping[str, str]] = {}
     default_u_max: ClassVar[tuple[float, ...]] = (1.0,)
+    input_dimension: ClassVar[tuple[int, int] | None] = None
+    """The physical dimension of the inputs as (time, angle) exponents, ``(-2, 1)`` for an
+    acceleration in rad/s^2; None for a normalised model whose inputs are plain numbers.  A
+    script's input bound must have this dimension or be a plain number (in the plant's units)."""
     departures: ClassVar[tuple[str, ...]] = ()
     """Where the model departs from the printed thesis, for docs and `dmdl plants` (listed in
     docs/plants.md, "Departures from the printed thesis")."""

@@ -16,6 +16,7 @@ class DoubleIntegrator(Plant):
     (2.4).
     """
 
+    input_dimension = (-2, 1)
     name = "double_integrator"
     source = "(2.2)"
     description = "double integrator thetaddot = u"
@@ -45,6 +46,7 @@ class Torus(Plant):
     angles by ``(alpha, beta)`` in time ``T``.
     """
 
+    input_dimension = (-1, 1)
     name = "torus"
     source = "Section 2.2"
     description = "kinematic torus theta1dot = u1, theta2dot = u2"

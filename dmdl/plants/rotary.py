@@ -26,6 +26,7 @@ class RotaryPendulum(Plant):
     comes from linearising the misprinted term) and ``b4 = -m2l2 L1 / I2 = -1.408``.
     """
 
+    input_dimension = (-2, 1)
     name = "rotary_pendulum"
     source = "(3.16), corrected"
     description = "rotary (Furuta) pendulum, motor acceleration input"

@@ -241,6 +241,7 @@ class RotaryDoublePendulum(TwoLinkPlant):
     The input bound (50 rad/s^2) is a choice of this package: the thesis gives none.
     """
 
+    input_dimension = (-2, 1)
     name = "rotary_double_pendulum"
     source = "(3.11)"
     description = "rotary double pendulum, motor acceleration input"

@@ -51,6 +51,9 @@ class Backend:
     rate_hz: float
     #: True when the backend can locate guard crossings between samples (simulation)
     can_locate: bool = False
+    #: samples between a measurement and the command computed from it taking effect, as the
+    #: checker verifies the holds (`dmdl check --delay`): 0 in simulation
+    input_delay_samples: int = 0
 
     def start(self, x0: NDArray) -> tuple[float, NDArray]:  # pragma: no cover - interface
         raise NotImplementedError
