@@ -9,10 +9,10 @@ from dmdl.checker.check import (
     ScriptFileError,
     check_bytes,
     check_file,
-    check_fragment,
     check_script,
     check_source,
 )
+from dmdl.checker.fragment import check_fragment
 
 __all__ = [
     "CheckResult",

@@ -18,7 +18,7 @@ from __future__ import annotations
 __all__ = ["Diagnostic", "ScriptErrors", "render_span", "NOT_TEXT_CODES"]
 
 import functools
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -59,17 +59,27 @@ class Diagnostic:
     related: tuple[tuple[Span, str], ...] = field(default=())
     severity: Literal["error", "warning"] = "error"
 
-    def render(self, source: str | None = None) -> str:
+    def render(self, source: str | None = None, *, sources: Mapping[str, str] | None = None) -> str:
         """``file:line:col: error[code]: message``, the source line with the span underlined,
-        the hint, then each related place the same way as a ``note``."""
+        the hint, then each related place the same way as a ``note``.
+
+        ``source`` is the text of the span's file; ``sources`` the text of each file by name,
+        for related places in other files (a REPL fragment's note about the script)."""
         s = self.span
+
+        def text_of(span: Span) -> str | None:
+            if sources is not None and span.file in sources:
+                return sources[span.file]
+            return source if span.file == s.file else None
+
         lines = [f"{s.file}:{s.line}:{s.column}: {self.severity}[{self.code}]: {_clip(self.message)}"]
-        lines.extend(render_span(s, None if self.code in NOT_TEXT_CODES else source))
+        main = source if source is not None or sources is None else sources.get(s.file)
+        lines.extend(render_span(s, None if self.code in NOT_TEXT_CODES else main))
         if self.hint:
             lines.append(f"hint: {_clip(self.hint)}")
         for rspan, note in self.related:
             lines.append(f"{rspan.file}:{rspan.line}:{rspan.column}: note: {_clip(note)}")
-            lines.extend(render_span(rspan, source if rspan.file == s.file else None))
+            lines.extend(render_span(rspan, text_of(rspan)))
         return "\n".join(lines)
 
     def to_json(self) -> dict[str, Any]:

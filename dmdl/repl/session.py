@@ -12,8 +12,8 @@ executor and the backend; every other thread (the prompt) talks to it in two way
   the answer.  The loop waits for its next sample time *on that queue*, so a change is served
   at once, not at the next sample.
 
-Checking a fragment (:func:`~dmdl.checker.check_fragment`: parsing, controller design, region
-of attraction) is the slow part and runs on the caller's thread, against the point the plant is
+Checking a fragment (:func:`~dmdl.checker.fragment.check_fragment`: parsing, controller design,
+region of attraction) is the slow part and runs on the caller's thread, against the point the plant is
 at or will be at when the queued atoms end (the stationary-point rule, thesis Section 2.2);
 the control thread appends the fragment only if the plant is still there.
 
@@ -44,8 +44,7 @@ from numpy.typing import NDArray
 from dmdl.automaton.executor import Executor, Observer
 from dmdl.automaton.history import History, Tee
 from dmdl.automaton.plan import AtomPlan, Plan
-from dmdl.checker import check_fragment
-from dmdl.checker.check import DECLARATION_KEYWORDS
+from dmdl.checker.fragment import Declarations, check_fragment, is_declaration
 from dmdl.errors import DmdlError, PlantFault, plural
 from dmdl.io.log import RunLog, open_log
 from dmdl.parser import ast
@@ -205,17 +204,6 @@ def script_index(script: ast.Script) -> tuple[dict[str, AtomEntry], list[str]]:
     return out, points
 
 
-def _strip_run(text: str) -> str:
-    """The script's text without its ``run`` line (the REPL runs fragments, not the run)."""
-    from dmdl.parser import parse
-
-    script = parse(text, "<repl>")
-    if script.run is None:
-        return text
-    sp = script.run.span
-    return text[:sp.start_pos] + text[sp.end_pos:]
-
-
 class _Events(Observer):
     """The executor's transitions, turned into session events (on the control thread)."""
 
@@ -293,7 +281,8 @@ class LiveSession:
 
     Parameters
     ----------
-    base : the script's text (its declarations; the ``run`` line is dropped).
+    base : the script's declarations (:class:`~dmdl.checker.fragment.Declarations`), or its
+        text (parsed as ``filename``); the ``run`` line is dropped.
     plan : the initial plan from the checker: plant, rate, bound, start state and the atoms to
         run first (the initial hold, or none: the plant starts in its safe behaviour).
     backend : a :class:`~dmdl.plants.sim.SimBackend` or a :class:`~dmdl.io.rig.RigBackend`
@@ -303,13 +292,12 @@ class LiveSession:
     on_event : called (on the control thread, keep it quick) for every :class:`SessionEvent`.
     """
 
-    def __init__(self, base: str, plan: Plan, backend: Any, *, filename: str = "<repl>",
+    def __init__(self, base: str | Declarations, plan: Plan, backend: Any, *, filename: str = "<script>",
                  realtime: bool = True, on_event: Callable[[SessionEvent], None] | None = None,
                  initial_note: str = "") -> None:
-        from dmdl.parser import parse
-
-        self.base = _strip_run(base)
-        self.filename = filename
+        #: the script's declarations and those typed since (each fragment is checked against them)
+        self.base = Declarations.parse(base, filename) if isinstance(base, str) else base
+        self.filename = self.base.filename
         self.plan = plan
         self.plant = plan.plant
         self.is_rig = hasattr(backend, "safe_stop") and hasattr(backend, "rearm")
@@ -319,7 +307,7 @@ class LiveSession:
         self.realtime = realtime and not self.is_rig  # a rig is paced by its own clock
         self.initial_note = initial_note
         self.points: dict[str, NDArray] = dict(plan.points)
-        self.atoms, self.point_names = script_index(parse(self.base, filename))
+        self.atoms, self.point_names = script_index(self.base.script)
         self.history = History()
         self.faults: list[dict[str, Any]] = []
         self.events: list[SessionEvent] = []
@@ -434,46 +422,54 @@ class LiveSession:
     # -- changes (queued to the control thread) -------------------------------------------------
 
     def submit(self, text: str) -> FragmentResult:
-        """Check a fragment against where the plant is (or will be) and run or declare it."""
-        from dmdl.parser import parse
+        """Check a fragment against where the plant is (or will be) and run or declare it.
 
-        frag = text.strip()
+        ``text`` is the line as typed (its diagnostics cite ``<repl>:1:COL``, columns counted
+        in it); the declarations it makes are kept for the next fragments (as ``<repl:N>``)."""
+        frag = text.rstrip("\r\n")
         if self._closed:
             raise SessionError("the session is closed")
         if self._lost is not None:
             return FragmentResult(False, f"the plant is lost ({self._lost}); only :quit is left")
         w = self.where()
-        is_decl = frag.split(None, 1)[0] in DECLARATION_KEYWORDS
         at = w.point
-        if at is None and not is_decl:
+        if at is None and not is_declaration(frag):
             return FragmentResult(False, f"the plant is at no stationary point ({w.describe()}); "
                                   "nothing can start from here")
         x = self._snap.x if (w.status != "running" and self._snap is not None) else None
-        result, new_base = check_fragment(self.base, frag, at=at, x=x, filename=self.filename)
+        result, new_base = check_fragment(self.base, frag, at=at, x=x)
         if not result.ok:
             return FragmentResult(False, result.render() or "rejected by the checker", start=at)
-        if result.plan is None:  # declarations: remembered for the next fragments
-            self.base = new_base
-            script = parse(new_base, self.filename)
-            old = set(self.atoms) | set(self.point_names)
-            self.atoms, self.point_names = script_index(script)
-            new = tuple(n for n in (*self.atoms, *self.point_names) if n not in old)
+        plan = result.plan
+        if plan is None or not plan.atoms:  # declarations: remembered for the next fragments
+            new = self._declare(new_base)
             shown = "; ".join(" ".join(self.atoms[n].describe().split()) if n in self.atoms else f"{n} (point)"
                               for n in new)
             return FragmentResult(True, f"defined {shown}" if new else "declarations accepted", declared=new)
-        plan = result.plan
         self.points.update(plan.points)
         atoms = list(plan.atoms)
         names = tuple(a.name for a in atoms)
         end = atoms[-1].target or at
 
         def append() -> str:
-            return self._append(atoms, at, plan.duration, frag)
+            return self._append(atoms, at, plan.duration, frag.strip())
 
         how = self._call(append)
+        declared = self._declare(new_base)  # declarations before a run line of the same fragment
         arrow = f"{at} -> {end}" if end != at else f"at {at}"
         tail = "" if atoms[-1].kind == "hold" else f"; it ends without a hold: then safe ({self.safe_kind})"
-        return FragmentResult(True, f"{how} {', '.join(names)} ({arrow}){tail}", names, start=at, end=end)
+        pre = f"defined {', '.join(declared)}; " if declared else ""
+        return FragmentResult(True, f"{pre}{how} {', '.join(names)} ({arrow}){tail}", names, declared,
+                              start=at, end=end)
+
+    def _declare(self, base: Declarations) -> tuple[str, ...]:
+        """Take ``base`` (the declarations with a fragment's added); the names it adds."""
+        if base is self.base:
+            return ()
+        self.base = base
+        old = set(self.atoms) | set(self.point_names)
+        self.atoms, self.point_names = script_index(base.script)
+        return tuple(n for n in (*self.atoms, *self.point_names) if n not in old)
 
     def stop(self, why: str = ":stop") -> str:
         """Safe stop now: the running atom, the queue and the idle hold end (u = 0 / DISARM)."""
@@ -737,7 +733,9 @@ class LiveSession:
         pa, pb = self.points.get(a), self.points.get(b)
         if pa is None or pb is None:
             return False
-        return bool(np.max(np.abs(self.plant.difference(pa, pb))) < 1e-9)
+        from dmdl.checker.check import STATE_TOL
+
+        return bool(np.max(np.abs(self.plant.difference(pa, pb))) <= STATE_TOL)
 
     def _emit(self, ev: SessionEvent) -> None:
         with self._events_lock:
@@ -778,7 +776,13 @@ def initial_plan(text: str, filename: str) -> tuple[Plan, str]:
         (with the checker's message) when the script's declarations are invalid or the plant's
         start cannot be placed at a point of the script.
     """
-    from dmdl.checker import check_source
+    plan, note, _decls = _initial(text, filename)
+    return plan, note
+
+
+def _initial(text: str, filename: str) -> tuple[Plan, str, Declarations]:
+    """:func:`initial_plan`, and the script's declarations (parsed once, for the session)."""
+    from dmdl.checker import check_script
     from dmdl.parser import parse
     from dmdl.parser.diagnostics import ScriptErrors
 
@@ -786,24 +790,22 @@ def initial_plan(text: str, filename: str) -> tuple[Plan, str]:
         script = parse(text, filename)
     except ScriptErrors as exc:
         raise SessionError(exc.render(text)) from None
-    decls = check_source(_strip_run(text), filename)
-    if not decls.ok:
-        raise SessionError(decls.render())
-    tried: list[str] = []
+    decls = Declarations.of_script(script)
+    checked = check_script(decls.script)
+    if not checked.ok:
+        raise SessionError(checked.render())
     for name in _first_holds(script):
-        r, _ = check_fragment(text, name, at=None, filename=filename)
+        r, _ = check_fragment(decls, name, at=None)
         if r.ok and r.plan is not None:
-            note = f"the plant starts at {r.info.get('start')}, held by {name}"
-            return r.plan, note
-        tried.append(name)
+            return r.plan, f"the plant starts at {r.info.get('start')}, held by {name}", decls
     for a in script.atoms:
         if isinstance(a, ast.HoldAtom):
             continue
-        r, _ = check_fragment(text, a.name.id, at=None, filename=filename)
+        r, _ = check_fragment(decls, a.name.id, at=None)
         if r.ok and r.plan is not None:
             r.plan.atoms = []
             return r.plan, (f"the plant starts at {r.info.get('start')} in its safe behaviour "
-                            "(no hold of the script holds that point)")
+                            "(no hold of the script holds that point)"), decls
     raise SessionError(f"{filename}: the REPL cannot place the plant's start at a point where one of the "
                        "script's atoms begins; give the plant `start at POINT` and a hold at that point")
 
@@ -837,7 +839,7 @@ def open_session(path: str | Path, *, device: str | None = None, baud: int = 115
             except ScriptErrors as exc:
                 raise SessionError(exc.render()) from None
             raise SessionError(f"{name}: the file is not valid UTF-8") from None  # pragma: no cover
-    plan, note = initial_plan(text, name)
+    plan, note, decls = _initial(text, name)
     if device:
         from dmdl.io.rig import RigBackend, parse_offsets
 
@@ -846,4 +848,4 @@ def open_session(path: str | Path, *, device: str | None = None, baud: int = 115
         backend.open()
     else:
         backend = SimBackend(plan.plant, plan.rate_hz, u_max=plan.u_max)
-    return LiveSession(text, plan, backend, filename=name, realtime=realtime, on_event=on_event, initial_note=note)
+    return LiveSession(decls, plan, backend, realtime=realtime, on_event=on_event, initial_note=note)

@@ -71,20 +71,34 @@ class Shell:
             return None
 
     def handle(self, line: str) -> Reply:
-        """The reply to one line (never raises for bad input: the reply says what is wrong)."""
+        """The reply to one line; never raises (but KeyboardInterrupt): what goes wrong, a bad
+        argument or even a bug in dmdl, is the reply's message, and the session, with the
+        plant under control on its own thread, goes on."""
         text = line.strip()
         if not text or text.startswith("#"):
             # blank lines and comments do nothing (one --json object each all the same)
             return Reply(line.rstrip("\n"), True, self.where_point(), "")
+        what = text.partition(" ")[0] if text.startswith(":") else "the fragment"
         try:
             if text.startswith(":"):
                 ok, msg = self._command(text)
             else:
-                res = self.session.submit(text)
+                # as typed (leading blanks kept): its diagnostics count columns in this line
+                res = self.session.submit(line.rstrip("\r\n"))
                 ok, msg = res.ok, res.message
-        except (DmdlError, OSError) as exc:
-            ok, msg = False, str(exc)
+        except (DmdlError, OSError, ValueError) as exc:  # what the user gave cannot be done
+            ok, msg = False, str(exc) or f"{what}: {type(exc).__name__}"
+        except Exception as exc:  # noqa: BLE001 - a bug in dmdl: said, and the session goes on
+            detail = str(exc).splitlines()[0][:200] if str(exc) else ""
+            ok, msg = False, (f"internal error in {what}: {type(exc).__name__}" + (f": {detail}" if detail else "")
+                              + f" (a bug in dmdl; the plant is as it was: {self._where_text()})")
         return Reply(line.rstrip("\n"), ok, self.where_point(), msg, quit=self.quitting)
+
+    def _where_text(self) -> str:
+        try:
+            return self.session.where().describe()
+        except Exception:  # noqa: BLE001 - only for a message about another failure
+            return "unknown"
 
     def _command(self, text: str) -> tuple[bool, str]:
         s = self.session
@@ -118,6 +132,8 @@ class Shell:
         arg = arg.removesuffix("--force").strip() if force else arg
         if name in (":log", ":plot") and not arg:
             return False, f"{name} needs a file name, e.g. {name} session.{'csv' if name == ':log' else 'png'}"
+        if "\x00" in arg:
+            return False, f"{name}: a file name cannot contain a NUL byte (\\x00): {arg!r}"
         if name == ":log":
             return True, s.log_to(None if arg == "off" else Path(arg), force=force)
         if name == ":plot":
