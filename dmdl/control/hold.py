@@ -32,6 +32,11 @@ if TYPE_CHECKING:
     from dmdl.control.roa import Region
 
 
+#: how far outside the certified set (normalised margin) a hold's entry state still counts as
+#: caught: rounding, on a boundary a located guard lands on exactly
+_CATCH_SLACK = 1e-9
+
+
 class HoldController(Controller):
     """``u = u_eq - k (x - x*) + v``, ``x*`` on the entry state's turn; ``v`` picked at reset from ``region``.
 
@@ -73,7 +78,12 @@ class HoldController(Controller):
         # caught: the state is in the certified region, where the law chosen now is the one the
         # certificate covers (an ellipsoid around the rest point picked here is invariant)
         r = self.region
-        self._caught = not isinstance(r, CertifiedRegion) or r.empty or bool(r.contains(x))
+        # (judged by guard_margin, the function of the `in roa` guard, with a slack of 1e-9 of
+        # the set's radius: a guard located in continuous time starts the hold on the boundary
+        # itself, where the sign of the margin is rounding; the certificate's strict decrease on
+        # the boundary covers that far by continuity)
+        self._caught = not isinstance(r, CertifiedRegion) or r.empty or \
+            r.guard_margin(np.ascontiguousarray(x, dtype=float)) >= -_CATCH_SLACK
         self._choose_v(x)
         self._bias = self.u_eq + self.v  # the law's constant part, fixed for the mode
         self._bias0 = float(self._bias[0])
@@ -91,7 +101,7 @@ class HoldController(Controller):
         self.v = np.zeros(self.n_inputs)
         r = self.region
         if isinstance(r, CertifiedRegion):
-            if not r.empty and bool(r.contains(x)):
+            if not r.empty and self._caught:
                 # the certified law (dmdl.control.certify): v = 0 around the point, or the rest
                 # point along Ker A that the quotient certificate covers
                 if self.n_inputs == 1:
