@@ -245,3 +245,42 @@ atom stay = hold origin with lqr()
     ok = check_source(base + "run east, stay for 10 s\n")
     assert ok.ok, ok.render()
     assert np.isfinite(ok.plan.duration)
+
+
+# -- the affine atom's output map y = h(x) (Section 2.1) ----------------------------------------
+
+
+def test_the_output_map_selects_the_states_k_and_d_act_on() -> None:
+    # v = u + K (y - d) with y = theta1 only: theta1 is pulled to d = 1, theta2 is left alone
+    r = check_source("""plant torus
+  input |u1| <= 1, |u2| <= 1
+  start at origin
+atom pull = affine(u = [0, 0], K = [[-2], [0]], d = [1], y = (theta1)) for 3 s
+run pull
+""")
+    assert r.ok and r.plan is not None, r.render()
+    res = run_plan(r.plan)
+    assert res.status == "completed"
+    # an independent reference: the kinematic torus under the held, saturated input, sample
+    # by sample (theta1' = u1 exactly, so the recursion is the exact sampled solution)
+    dt, e = r.plan.dt, -1.0  # e = theta1 - d
+    for _ in range(round(3.0 / dt)):
+        e += dt * min(1.0, max(-1.0, -2.0 * e))
+    assert res.final_state["theta1"] == pytest.approx(1.0 + e, abs=1e-9)
+    assert res.final_state["theta2"] == 0.0
+
+
+def test_an_output_map_must_name_distinct_states() -> None:
+    base = "plant pendulum\natom h = hold down with affine(K = [[-5]], y = {y}) for 3 s\nrun h\n"
+    assert check_source(base.format(y="(x)")).ok
+    assert codes(check_source(base.format(y="(x, q)"))) == ["unknown-state"]
+    assert codes(check_source(base.format(y="(x, x)"))) == ["bad-output-map"]
+    assert codes(check_source(base.format(y="(1)"))) == ["bad-output-map"]
+
+
+def test_the_docs_controller_table_is_the_registry() -> None:
+    from pathlib import Path
+
+    from dmdl.cli.controllers import markdown_table
+
+    assert markdown_table() in (Path(__file__).parent.parent / "docs" / "language.md").read_text()

@@ -147,7 +147,26 @@ class CheckResult:
         }
         if self.not_shown:
             out["not_shown"] = self.not_shown
+        if self.plan is not None:
+            out["regions"] = _regions(self.plan)
         return out
+
+
+def _regions(plan: Plan) -> dict[str, Any]:
+    """Each hold's regions for ``--json``: the certified one that guards and invariants use (with
+    its certificate), and the linear ``L`` of Thm 4.1.2 (``roa_linear``)."""
+    out: dict[str, Any] = {}
+    for a in plan.atoms:
+        r = a.region
+        if a.kind != "hold" or r is None or a.name in out:
+            continue
+        linear = getattr(r, "linear", None)
+        out[a.name] = {
+            "roa": r.describe(),
+            "roa_linear": (linear or r).describe(),
+            "certificate": getattr(r, "certificate", None),
+        }
+    return out
 
 
 class _Checker:
@@ -508,6 +527,14 @@ class _Checker:
                 ok = False
                 continue
             ps = cspec.params.get(key)
+            if ps is not None and ps.kind == "names":
+                # the output map y = (theta1, theta2) of an affine atom: state names, not a value
+                idx = self._state_names(kw.value)
+                if idx is None:
+                    ok = False
+                else:
+                    params[key] = idx
+                continue
             if ps is None:
                 guess = did_you_mean(key, cspec.params)
                 self.error("unknown-parameter", f"{cspec.name} has no parameter {key!r}", kw.name.span,
@@ -533,6 +560,26 @@ class _Checker:
                            f"{key}: {ps.doc}")
                 ok = False
         return params if ok else None
+
+    def _state_names(self, value: ast.Expr) -> tuple[int, ...] | None:
+        """The state indices an output map names (``y = (theta1, theta2)``), or None (reported)."""
+        plant = self.plant
+        assert plant is not None
+        items = value.items if isinstance(value, (ast.Tuple, ast.Vector)) else (value,)
+        out: list[int] = []
+        for it in items:
+            if not isinstance(it, ast.Name):
+                self.error("bad-output-map", "the output map y of an affine atom is a list of state names",
+                           it.span, "write `y = (theta1, theta2)`")
+                return None
+            if it.id not in plant.state_names:
+                self._unknown("state", it.id, it.span, plant.state_names)
+                return None
+            out.append(plant.state_index(it.id))
+        if len(set(out)) != len(out):
+            self.error("bad-output-map", "the output map names a state twice", value.span)
+            return None
+        return tuple(out)
 
     def _design(self, info: AtomInfo) -> None:
         plant = self.plant

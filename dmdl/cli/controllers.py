@@ -8,7 +8,7 @@ that would accept the atom.
 
 from __future__ import annotations
 
-__all__ = ["add_parser", "run", "controller_record"]
+__all__ = ["add_parser", "run", "controller_record", "markdown_table"]
 
 import argparse
 import json
@@ -66,6 +66,25 @@ def controller_record(name: str) -> dict[str, Any]:
         "params": {k: {"kind": p.kind, "default": _plain(p.default), "required": p.required, "doc": p.doc}
                    for k, p in c.params.items()},
     }
+
+
+def markdown_table() -> str:
+    """The controllers as the Markdown table of docs/language.md, "Controllers" (a test keeps
+    the two equal, so the doc cannot drift from the registry)."""
+    from dmdl.control import library
+
+    def params(c: library.ControllerSpec) -> str:
+        parts = []
+        for k, p in c.params.items():
+            extra = ("" if p.default is None else f", default {p.default}") + (", required" if p.required else "")
+            parts.append(f"`{k}` ({p.kind}{extra}): {p.doc}")
+        return "; ".join(parts) or "none"
+
+    rows = ["| controller | atoms | plants | moves | parameters | what it is |", "|---|---|---|---|---|---|"]
+    for c in library.CONTROLLERS.values():
+        plants = "every plant" if c.plants is None else ", ".join(f"`{p}`" for p in sorted(c.plants))
+        rows.append(f"| `{c.name}` | {', '.join(sorted(c.kinds))} | {plants} | {c.moves} | {params(c)} | {c.doc} |")
+    return "\n".join(rows)
 
 
 def _plain(v: Any) -> Any:

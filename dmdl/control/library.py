@@ -283,6 +283,12 @@ def _build_affine(req: DesignRequest) -> Design:
     n, m = req.plant.n_states, req.plant.n_inputs
     hold = req.kind == "hold"
     u_arg, d_arg = req.params.get("u"), req.params.get("d")
+    # the output map y = h(x) of Section 2.1: a selection of states (default: all of them);
+    # K and d are then of the output's size p, and the law is u + K (C x - d), C = I[y]
+    y = req.params.get("y")
+    idx = list(range(n)) if y is None else [int(i) for i in y]
+    p = len(idx)
+    C = np.eye(n)[idx]
     u_default = (np.zeros(m) if req.u_eq is None else np.asarray(req.u_eq, dtype=float)) if hold else np.zeros(m)
     u = (u_default if u_arg is None else np.asarray(u_arg, dtype=float)).reshape(-1)
     if u.size == 1 and m > 1:
@@ -290,13 +296,20 @@ def _build_affine(req: DesignRequest) -> Design:
     if u.shape != (m,):
         raise ParameterError(f"u: expected {plural(m, 'input value')}, got {u.size}", code="wrong-shape", param="u")
     K = req.params.get("K")
-    K = np.zeros((m, n)) if K is None else np.atleast_2d(np.asarray(K, dtype=float))
-    if K.shape != (m, n):
-        raise ParameterError(f"K: expected an {m} x {n} matrix, got shape {K.shape}", code="wrong-shape", param="K")
-    d_default = np.asarray(req.target, dtype=float) if hold else np.zeros(n)
-    d = (d_default if d_arg is None else np.asarray(d_arg, dtype=float)).reshape(-1)
-    if d.shape != (n,):
-        raise ParameterError(f"d: expected {n} values, got {d.size}", code="wrong-shape", param="d")
+    K = np.zeros((m, p)) if K is None else np.atleast_2d(np.asarray(K, dtype=float))
+    if K.shape != (m, p):
+        raise ParameterError(f"K: expected an {m} x {p} matrix (inputs x outputs), got shape {K.shape}",
+                             code="wrong-shape", param="K")
+    d_default = C @ np.asarray(req.target, dtype=float) if hold else np.zeros(p)
+    d_out = (d_default if d_arg is None else np.asarray(d_arg, dtype=float)).reshape(-1)
+    if d_out.shape != (p,):
+        raise ParameterError(f"d: expected {p} values (one per output), got {d_out.size}", code="wrong-shape",
+                             param="d")
+    # in state coordinates: K C, and a reference state equal to d on the outputs (and, for a
+    # hold, to the point elsewhere, where K C has no weight)
+    K = K @ C
+    d = np.asarray(req.target, dtype=float).copy() if hold else np.zeros(n)
+    d[idx] = d_out
     if hold:
         return _affine_hold(req, u, K, d, "u" if u_arg is not None or d_arg is None else "d")
     # LinearFeedback computes u0 - K'(x - x0); MDL's sign is + K (y - d)
@@ -378,7 +391,8 @@ register(ControllerSpec(
     "affine", frozenset({"affine", "hold"}),
     {"u": ParamSpec("vector", None, "open-loop input (as a hold: the point's feed-forward)"),
      "K": ParamSpec("matrix", None, "feedback gain on y - d (as a hold: A + B K must be stable)"),
-     "d": ParamSpec("vector", None, "reference output (as a hold: the point)")},
+     "d": ParamSpec("vector", None, "reference output (as a hold: the point)"),
+     "y": ParamSpec("names", None, "output map y = (coord, ...): the states K and d act on (default: all)")},
     _build_affine, "MDL's affine atom v = u + K (y - d), y = x (Section 2.1); as a hold, u + K (x - x*)"))
 
 
@@ -561,7 +575,7 @@ register(ControllerSpec(
 register(ControllerSpec(
     "energy", frozenset({"move"}),
     {"k": ParamSpec("number", 10.0, "energy gain"),
-     "delta": ParamSpec("number", 0.02, "coast when |E - 1| < delta")},
+     "delta": ParamSpec("number", 0.02, "coast when abs(E - 1) < delta")},
     _build_energy, "Astrom-Furuta energy control u = sat(k (E - 1) theta2dot cos theta2)"))
 register(ControllerSpec(
     "dumbbell", frozenset({"turn"}),
