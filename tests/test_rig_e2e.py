@@ -216,7 +216,9 @@ def test_swingup_on_the_thesis_link_as_in_simulation(rig, tmp_path):
 
     rows = read_csv(log)
     check_log_complete(rows, s, emu)
-    assert len(rows) == round(20.0 * RATE)  # every sample of the 20 s: none lost on a clean link
+    # every sample of the 20 s is logged, but for those a busy host skipped (late_samples: it
+    # takes the newest SAMPLE and logs that one): none lost on a clean link
+    assert round(20.0 * RATE) - late <= len(rows) <= round(20.0 * RATE), (len(rows), late)
     t, th2 = col(rows, "t"), col(rows, "theta2")
     last = t >= s["duration_s"] - 5.0
     assert np.all(np.array([r["atom"] for r in rows])[last] == "balance")
