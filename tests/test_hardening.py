@@ -253,7 +253,19 @@ def test_log_and_plot_refuse_a_file_dmdl_did_not_write(tmp_path):
         assert dmdl("run", str(SCRIPTS / "torus.chor"), "--log", str(jl)).returncode == 0
 
 
-@pytest.mark.parametrize("fmt", ["svg", "pdf"])
+@pytest.mark.parametrize("text", [b"notes: plotted with dmdl 0.1 yesterday\n",
+                                  b"\x89PNG\r\n\x1a\n not a plot dmdl drew",
+                                  b"%PDF-1.4 typed by hand, mentions dmdl here"])
+def test_a_file_that_only_mentions_dmdl_is_not_one_of_its_pictures(tmp_path, text):
+    from dmdl.io.outputs import is_previous_output
+
+    for suffix in (".png", ".svg", ".pdf"):
+        f = tmp_path / f"notes{suffix}"
+        f.write_bytes(text)
+        assert not is_previous_output(f, "plot"), (suffix, text)
+
+
+@pytest.mark.parametrize("fmt", ["png", "svg", "pdf"])
 def test_a_previous_picture_is_recognised_in_every_format_dmdl_marks(tmp_path, fmt):
     pytest.importorskip("matplotlib")
     from dmdl.io.outputs import is_previous_output

@@ -66,15 +66,20 @@ def is_previous_output(path: str | os.PathLike, kind: Kind) -> bool:
         return isinstance(rec, dict) and rec.get("type") in _JSONL_TYPES and "t" in rec
     if kind == "dot":
         return head.startswith(DOT_HEADER.encode())
-    # a picture: matplotlib writes metadata={"Software"/"Creator": "dmdl ..."} near the start
-    # of a PNG (a tEXt chunk) or an SVG (<dc:title>), at the end of a PDF (its /Info)
-    mark = f"{MARK} ".encode()
-    if mark in head:
-        return True
+    # a picture: matplotlib writes metadata={"Software"/"Creator": "dmdl ..."} in the format's
+    # own field, near the start of a PNG (a tEXt chunk) or an SVG (<dc:title>), at the end of a
+    # PDF (its /Info). The field is required, not the bare word: a note that says "dmdl " is not
+    # a picture dmdl drew, and must not be overwritten
+    if head.startswith(b"\x89PNG\r\n\x1a\n"):
+        return f"tEXtSoftware\x00{MARK} ".encode() in head
+    if head.lstrip().startswith((b"<?xml", b"<svg")):
+        return f"<dc:title>{MARK} ".encode() in head
+    if not head.startswith(b"%PDF-"):
+        return False
     try:
         with open(p, "rb") as f:
             f.seek(max(0, os.fstat(f.fileno()).st_size - (1 << 16)))
-            return mark in f.read()
+            return f"/Creator ({MARK} ".encode() in f.read()
     except OSError:
         return False
 
