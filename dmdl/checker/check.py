@@ -25,6 +25,7 @@ __all__ = ["CheckResult", "check_source", "check_file", "check_bytes", "check_sc
            "ScriptFileError", "DECLARATION_KEYWORDS"]
 
 import math
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -98,7 +99,7 @@ class AtomInfo:
     turns: int = 0
     design: library.Design | None = None
     duration: float | None = None
-    make_until: Callable[[], G.Guard] | None = None
+    until: G.GuardSpec | None = None
     handles_exit: bool = False
     ok: bool = True
 
@@ -691,12 +692,13 @@ class _Checker:
         a = info.decl
         if a.until is None or not info.ok:
             return
-        factory = self.trigger(a.until, info)
-        if factory is not None:
-            info.make_until = factory
+        spec = self.trigger(a.until, info)
+        if spec is not None:
+            info.until = spec
 
-    def trigger(self, t: ast.Trigger, owner: AtomInfo) -> Callable[[], G.Guard] | None:
-        """A factory of fresh guards for trigger ``t`` (or None after reporting errors)."""
+    def trigger(self, t: ast.Trigger, owner: AtomInfo) -> G.GuardSpec | None:
+        """The specification of trigger ``t``, plain data that :func:`dmdl.automaton.guards.lower`
+        makes fresh guards of (or None after reporting errors)."""
         plant = self.plant
         assert plant is not None
         names = RuntimeNames(plant.state_names, plant.input_names, self.energy)
@@ -710,19 +712,12 @@ class _Checker:
                     # `after 0 s` fires at once and `after -2 s` before the atom began
                     self.error("bad-duration", f"a duration must be > 0, got {T:g} s", t.duration.span)
                     return None
-                return lambda: G.after(T)
+                return G.AfterSpec(T)
             if isinstance(t, ast.Compare):
-                lf, rf = compile_expr(t.left, names), compile_expr(t.right, names)
-                op = t.op
-                if op in (">", ">="):
-                    fn = (lambda c: lf(c) - rf(c)) if op == ">=" else (lambda c: lf(c) - rf(c) - 1e-12)
-                elif op in ("<", "<="):
-                    fn = (lambda c: rf(c) - lf(c)) if op == "<=" else (lambda c: rf(c) - lf(c) - 1e-12)
-                elif op == "==":
-                    fn = lambda c: 1e-9 - abs(lf(c) - rf(c))  # noqa: E731
-                else:
-                    fn = lambda c: abs(lf(c) - rf(c)) - 1e-9  # noqa: E731
-                return lambda: G.Level(defined(fn, text), text)
+                # compiled here for the located errors; lowering compiles the same expressions again
+                compile_expr(t.left, names), compile_expr(t.right, names)
+                return G.CompareSpec(t.left, t.op, t.right, text, tuple(names.states), tuple(names.inputs),
+                                     names.energy)
             if isinstance(t, ast.Crosses):
                 n = t.coord.id
                 if n not in plant.state_names:
@@ -733,13 +728,7 @@ class _Checker:
                 if v is None:
                     return None
                 direction = {"upward": 1, "downward": -1, None: 0}[t.direction]
-                if n in plant.angles:
-                    fn = _angle_offset(i, v)
-                    jump = math.pi
-                else:
-                    fn = _offset(i, v)
-                    jump = math.inf
-                return lambda: G.Crossing(fn, text, direction=direction, jump=jump, hysteresis=1e-3)
+                return G.CrossingSpec(i, float(v), n in plant.angles, direction, text)
             if isinstance(t, ast.InRoa):
                 target = self.atoms.get(t.atom.id)
                 if target is None:
@@ -764,7 +753,7 @@ class _Checker:
                 region = target.design.region
                 if owner.name == target.name:
                     owner.handles_exit = True
-                return lambda: G.Level(lambda c: region.guard_margin(c.x), text)
+                return G.InRegionSpec(target.name, region, text)
             if isinstance(t, ast.Near):
                 p = self.points.get(t.point.id)
                 if p is None:
@@ -783,14 +772,13 @@ class _Checker:
                 if r <= 0:
                     self.error("bad-radius", f"a radius must be > 0, got {r:g}", t.radius.span)
                     return None
-                x0 = p.state
-                return lambda: G.Level(lambda c: r - float(np.linalg.norm(plant.difference(c.x, x0))), text)
+                return G.NearSpec(p.name, tuple(float(q) for q in p.state), float(r), text)
             if isinstance(t, (ast.And, ast.Or)):
                 parts = [self.trigger(o, owner) for o in t.operands]
                 if any(p is None for p in parts):
                     return None
-                cls = G.AllOf if isinstance(t, ast.And) else G.AnyOf
-                return lambda: cls([p() for p in parts], text)  # type: ignore[misc]
+                cls = G.AllSpec if isinstance(t, ast.And) else G.AnySpec
+                return cls(tuple(p for p in parts if p is not None), text)
             if isinstance(t, ast.Not):
                 inner = self.trigger(t.operand, owner)
                 if inner is None:
@@ -801,7 +789,7 @@ class _Checker:
                     return None
                 if isinstance(t.operand, ast.InRoa) and t.operand.atom.id == owner.name:
                     owner.handles_exit = True
-                return lambda: G.Negation([inner()], text)
+                return G.NotSpec((inner,), text)
         except CompileError as exc:
             self.error(exc.code, exc.message, exc.span, exc.hint)
             return None
@@ -974,6 +962,16 @@ class _Checker:
         """``library.design(cname, req)``, checked finite; an identical request (``key``) is
         designed once, its design or its error reused."""
         cached = self._designs.get(key) if key is not None else None
+        plant = req.plant
+        gkey = None if key is None else (type(plant).__qualname__, plant.name, tuple(sorted(plant.params.items())),
+                                         plant.u_max.tobytes(), key)
+        if cached is None and gkey is not None and gkey in _DESIGN_CACHE:
+            # designed by an earlier check in this process (the REPL checks every fragment
+            # against the same declarations: an LQR is ~20 ms of LAPACK holding the GIL, which
+            # the live control thread of a rig cannot spare)
+            _DESIGN_CACHE.move_to_end(gkey)
+            cached = _DESIGN_CACHE[gkey]
+            self._designs[key] = cached
         if cached is None:
             try:
                 d = library.design(cname, req)
@@ -983,6 +981,10 @@ class _Checker:
                 cached = exc
             if key is not None:
                 self._designs[key] = cached
+                if gkey is not None and isinstance(cached, library.Design) and _cacheable(cname):
+                    _DESIGN_CACHE[gkey] = cached
+                    while len(_DESIGN_CACHE) > _DESIGN_CACHE_SIZE:
+                        _DESIGN_CACHE.popitem(last=False)
         if isinstance(cached, BaseException):
             raise cached.with_traceback(None)
         return cached
@@ -1085,20 +1087,11 @@ def _dedupe(diags: list[Diagnostic]) -> list[Diagnostic]:
     return out
 
 
-# closures over one coordinate each (typed: mypy cannot infer a lambda with default arguments)
-def _angle_offset(i: int, v: float) -> Callable[[G.GuardContext], float]:
-    return lambda c: float(wrap_angle(c.x[i] - v))
-
-
-def _offset(i: int, v: float) -> Callable[[G.GuardContext], float]:
-    return lambda c: float(c.x[i] - v)
-
-
-def _region_invariant(region: library.Region | CertifiedRegion, name: str) -> Callable[[], G.Guard]:
-    """A factory of the hold's invariant: stay in its region of attraction."""
+def _region_invariant(region: library.Region | CertifiedRegion, name: str) -> G.InRegionSpec:
+    """The hold's invariant, as a specification: stay in its region of attraction."""
     what = f"the certified region of attraction of {name}" if isinstance(region, CertifiedRegion) \
         else f"the region of attraction L({name})"
-    return lambda: G.Level(lambda ctx: region.guard_margin(ctx.x), what)
+    return G.InRegionSpec(name, region, what)
 
 
 def _design_hint(code: str, cname: str) -> str | None:
@@ -1137,6 +1130,20 @@ def _model_not_finite(plant: Plant) -> str | None:
         if not (np.all(np.isfinite(f)) and np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
             return f"its dynamics at {name}"
     return None
+
+
+#: designs shared by the checks of one process, least recently used first (see _designed);
+#: keyed by everything a design depends on, plant parameters included (_design_key)
+_DESIGN_CACHE: OrderedDict[Any, library.Design] = OrderedDict()
+_DESIGN_CACHE_SIZE = 256
+
+
+def _cacheable(cname: str) -> bool:
+    """The built-in controllers' designs depend only on the request; a user's may not."""
+    return cname in _BUILTIN_CONTROLLERS
+
+
+_BUILTIN_CONTROLLERS = frozenset(library.CONTROLLERS)
 
 
 def _design_key(cname: str, req: library.DesignRequest) -> tuple[Any, ...] | None:
@@ -1322,7 +1329,7 @@ def _check_script(script: ast.Script, *, start: str | None, x0_override: NDArray
         uses = c.check_string(run.items, run)
         if uses:
             last, lnode, ldur = uses[-1]
-            if not live and last.ok and not run_duration_rejected and total is None and ldur is None and last.duration is None and last.make_until is None \
+            if not live and last.ok and not run_duration_rejected and total is None and ldur is None and last.duration is None and last.until is None \
                     and not (last.design and last.kind == "turn"):
                 c.error("never-ends", f"the run never ends: its last atom, {last.name}, has no duration or guard",
                         lnode.span, "give the run a duration: `run ... for 10 s`, or the atom one: `... for 5 s`")
@@ -1363,7 +1370,7 @@ def _outlasts(c: _Checker, uses: list[tuple[AtomInfo, ast.Node, float | None]], 
     fixed = 0.0
     for a, _node, dur in uses:
         d = dur if dur is not None else a.duration
-        if d is None or a.make_until is not None:
+        if d is None or a.until is not None:
             return None  # an open end (a hold the run's `for` ends) or a guard: not fixed
         fixed += d
     if fixed < total - 1e-9:
@@ -1437,7 +1444,7 @@ def _plan(c: _Checker, uses: list[tuple[AtomInfo, ast.Node, float | None]], x0: 
         d = a.design
         assert d is not None
         region = d.region
-        inv: Callable[[], G.Guard] | None = None
+        inv: G.GuardSpec | None = None
         if a.kind == "hold" and region is not None:
             inv = _region_invariant(region, a.name)
         call = a.decl.call if isinstance(a.decl, ast.AffineAtom) else a.decl.controller
@@ -1445,12 +1452,12 @@ def _plan(c: _Checker, uses: list[tuple[AtomInfo, ast.Node, float | None]], x0: 
             name=a.name, kind=a.kind, make_controller=d.make,
             source=a.source or "", target=a.target or "",
             duration=dur if dur is not None else a.duration,
-            make_until=a.make_until, make_invariant=inv,
+            until=a.until, invariant=inv, plant=plant,
             on_exit="continue" if a.handles_exit else "fault",
             controller_name=call.name.id, region=region,
             point=c.points[a.target].state.copy() if a.target and a.kind == "hold" else None,
         ))
-        if a.kind in ("move", "turn", "circle") and atoms[-1].duration is None and a.make_until is not None:
+        if a.kind in ("move", "turn", "circle") and atoms[-1].duration is None and a.until is not None:
             # an end the checker can see: the default, until the nominal simulation measures one
             atoms[-1].limit = DEFAULT_ATOM_LIMIT_S
             atoms[-1].limit_reason = f"the default limit of {DEFAULT_ATOM_LIMIT_S:g} s"
