@@ -183,10 +183,10 @@ def g_nesting(rng: random.Random) -> bytes:
     elif place < 0.65:
         text = f"plant pendulum\natom a = hold down with lqr(Q = {expr})\nrun a\n"
     elif place < 0.8:
-        text = (f"plant pendulum\natom a = hold down with lqr() until " + "not " * k + "(" * rng.randrange(k)
+        text = ("plant pendulum\natom a = hold down with lqr() until " + "not " * k + "(" * rng.randrange(k)
                 + "x > 1" + ")" * rng.randrange(k) + "\nrun a\n")
     else:
-        text = f"plant pendulum\natom a = hold down with lqr() for 1 s\nrun " + "repeat 2 (" * k + "a" + ")" * k + "\n"
+        text = "plant pendulum\natom a = hold down with lqr() for 1 s\nrun " + "repeat 2 (" * k + "a" + ")" * k + "\n"
     return text.encode()
 
 

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 __all__ = ["Mode", "Edge", "ModeGraph", "build_graph"]
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from dmdl.automaton.guards import Guard, GuardSpec
 from dmdl.automaton.plan import Plan
 from dmdl.errors import plural
 
@@ -75,8 +77,8 @@ def build_graph(plan: Plan, *, max_uses: int = 500) -> ModeGraph:
         phases = list(ctrl.phases) if len(ctrl.phases) > 1 else [None]
         names = [tag if p is None else f"{tag}.{p}" for p in phases]
         inv = None
-        if a.make_invariant is not None:
-            inv = a.make_invariant().description + (" (leaving it: fault)" if a.on_exit == "fault" else "")
+        if a.invariant is not None or a.make_invariant is not None:
+            inv = _describe(a.invariant, a.make_invariant) + (" (leaving it: fault)" if a.on_exit == "fault" else "")
         for n in names:
             g.modes.append(Mode(n, a.name, a.kind, a.controller_name, inv))
         if prev_exit is not None:
@@ -99,10 +101,19 @@ def build_graph(plan: Plan, *, max_uses: int = 500) -> ModeGraph:
     return g
 
 
+def _describe(spec: GuardSpec | None, make: Callable[[], Guard] | None) -> str:
+    """A guard's description: its specification's text, or (a plan built by hand with only a
+    factory) the description of a guard it makes."""
+    if spec is not None:
+        return spec.text
+    assert make is not None
+    return make().description
+
+
 def _ends(a) -> str:  # type: ignore[no-untyped-def]
     parts = []
-    if a.make_until is not None:
-        parts.append(f"until {a.make_until().description}")
+    if a.until is not None or a.make_until is not None:
+        parts.append(f"until {_describe(a.until, a.make_until)}")
     if a.duration is not None:
         parts.append(f"after {a.duration:g} s")
     if a.kind == "turn":

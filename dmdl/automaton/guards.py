@@ -22,15 +22,32 @@ __all__ = [
     "AnyOf",
     "Negation",
     "after",
+    "AfterSpec",
+    "CompareSpec",
+    "CrossingSpec",
+    "InRegionSpec",
+    "NearSpec",
+    "AllSpec",
+    "AnySpec",
+    "NotSpec",
+    "GuardSpec",
+    "lower",
 ]
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
+import numpy as np
 from numpy.typing import NDArray
 
 from dmdl.errors import DmdlError
+
+if TYPE_CHECKING:
+    from dmdl.parser import ast
+    from dmdl.plants.base import Plant
 
 
 class GuardError(DmdlError, ArithmeticError):
@@ -193,3 +210,170 @@ def after(T: float) -> Level:
     return Level(lambda c: c.t_mode - T + 1e-12, f"after {T:g} s")
 
 
+
+
+# ---------------------------------------------------------------------------------------------
+# Guard specifications: what the checker emits, as plain (frozen, hashable) data.  Guards carry
+# memory (a crossing's previous value), so each atom use lowers its spec to fresh guards.
+
+
+@dataclass(frozen=True)
+class AfterSpec:
+    """``after T s``: time elapsed in the mode."""
+
+    T: float
+
+    @property
+    def text(self) -> str:
+        return f"after {self.T:g} s"
+
+
+@dataclass(frozen=True)
+class CompareSpec:
+    """``left op right`` over the trigger expression language (dmdl.checker.runtime).
+
+    ``left`` and ``right`` are the parsed expressions (frozen syntax nodes); ``states``,
+    ``inputs`` and ``energy`` are the names table they are compiled against.  The checker has
+    compiled them once already (a compile error is a located check error); lowering compiles
+    them again, through a cache, since a compiled expression has no memory.  ``energy`` is the
+    plant's link-energy function (compared by identity), the one part that is not data.
+    """
+
+    left: ast.Expr
+    op: str
+    right: ast.Expr
+    text: str
+    states: tuple[str, ...] = ()
+    inputs: tuple[str, ...] = ()
+    energy: Callable[[Any], float] | None = None
+
+
+@dataclass(frozen=True)
+class CrossingSpec:
+    """``x[index] crosses value`` (``direction`` +1 upward, -1 downward, 0 either); ``angle``:
+    the coordinate is an angle, the difference is wrapped and a jump of pi is a wrap."""
+
+    index: int
+    value: float
+    angle: bool
+    direction: int
+    text: str
+
+
+@dataclass(frozen=True)
+class InRegionSpec:
+    """The state is in ``region`` (a hold's region of attraction, produced by its design, kept
+    by reference: compared and hashed by identity), the region of hold ``atom``."""
+
+    atom: str
+    region: Any
+    text: str
+
+
+@dataclass(frozen=True)
+class NearSpec:
+    """``near point within radius``: the plant's distance to ``state`` is at most ``radius``."""
+
+    point: str
+    state: tuple[float, ...]
+    radius: float
+    text: str
+
+
+@dataclass(frozen=True)
+class AllSpec:
+    """``a and b ...``."""
+
+    parts: tuple[GuardSpec, ...]
+    text: str
+
+
+@dataclass(frozen=True)
+class AnySpec:
+    """``a or b ...``."""
+
+    parts: tuple[GuardSpec, ...]
+    text: str
+
+
+@dataclass(frozen=True)
+class NotSpec:
+    """``not a`` (``parts`` has one element)."""
+
+    parts: tuple[GuardSpec, ...]
+    text: str
+
+
+#: any guard specification
+GuardSpec = AfterSpec | CompareSpec | CrossingSpec | InRegionSpec | NearSpec | AllSpec | AnySpec | NotSpec
+
+
+@functools.lru_cache(maxsize=4096)
+def _compiled(e: ast.Expr, states: tuple[str, ...], inputs: tuple[str, ...],
+              energy: Callable[[Any], float] | None) -> Callable[[GuardContext], float]:
+    from dmdl.checker.runtime import RuntimeNames, compile_expr  # the expression language's compiler
+
+    return compile_expr(e, RuntimeNames(states, inputs, energy))
+
+
+def _compare_fn(s: CompareSpec) -> Callable[[GuardContext], float]:
+    from dmdl.checker.runtime import defined
+
+    lf = _compiled(s.left, s.states, s.inputs, s.energy)
+    rf = _compiled(s.right, s.states, s.inputs, s.energy)
+    op = s.op
+    fn: Callable[[GuardContext], float]
+    if op == ">=":
+        fn = lambda c: lf(c) - rf(c)  # noqa: E731
+    elif op == ">":
+        fn = lambda c: lf(c) - rf(c) - 1e-12  # noqa: E731
+    elif op == "<=":
+        fn = lambda c: rf(c) - lf(c)  # noqa: E731
+    elif op == "<":
+        fn = lambda c: rf(c) - lf(c) - 1e-12  # noqa: E731
+    elif op == "==":
+        fn = lambda c: 1e-9 - abs(lf(c) - rf(c))  # noqa: E731
+    else:
+        fn = lambda c: abs(lf(c) - rf(c)) - 1e-9  # noqa: E731
+    return defined(fn, s.text)
+
+
+def _crossing_fn(i: int, v: float, angle: bool) -> Callable[[GuardContext], float]:
+    if angle:
+        from dmdl.plants.base import wrap_angle
+
+        return lambda c: float(wrap_angle(c.x[i] - v))
+    return lambda c: float(c.x[i] - v)
+
+
+def _region_fn(region: Any) -> Callable[[GuardContext], float]:
+    return lambda c: region.guard_margin(c.x)
+
+
+def _near_fn(plant: Plant | None, state: tuple[float, ...], r: float) -> Callable[[GuardContext], float]:
+    if plant is None:
+        raise ValueError("a `near` guard needs the plant to measure the distance")
+    x0 = np.asarray(state, dtype=float)
+    return lambda c: r - float(np.linalg.norm(plant.difference(c.x, x0)))
+
+
+def lower(spec: GuardSpec, plant: Plant | None = None) -> Guard:
+    """A fresh :class:`Guard` for ``spec`` (``plant``: for ``near``, the plant's distance)."""
+    if isinstance(spec, AfterSpec):
+        return after(spec.T)
+    if isinstance(spec, CompareSpec):
+        return Level(_compare_fn(spec), spec.text)
+    if isinstance(spec, CrossingSpec):
+        return Crossing(_crossing_fn(spec.index, spec.value, spec.angle), spec.text, direction=spec.direction,
+                        jump=math.pi if spec.angle else math.inf, hysteresis=1e-3)
+    if isinstance(spec, InRegionSpec):
+        return Level(_region_fn(spec.region), spec.text)
+    if isinstance(spec, NearSpec):
+        return Level(_near_fn(plant, spec.state, spec.radius), spec.text)
+    if isinstance(spec, AllSpec):
+        return AllOf([lower(p, plant) for p in spec.parts], spec.text)
+    if isinstance(spec, AnySpec):
+        return AnyOf([lower(p, plant) for p in spec.parts], spec.text)
+    if isinstance(spec, NotSpec):
+        return Negation([lower(p, plant) for p in spec.parts], spec.text)
+    raise TypeError(f"not a guard specification: {spec!r}")

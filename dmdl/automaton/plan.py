@@ -3,7 +3,8 @@
 The checker (:mod:`dmdl.checker`) resolves names, expands ``repeat`` and sub-choreographies,
 designs each controller on the plant model and produces a :class:`Plan`; the automaton and the
 executor need nothing else.  Factories rather than instances, because guards and controllers
-carry memory and each use of an atom starts fresh.
+carry memory and each use of an atom starts fresh; the guards come as specifications (plain data,
+:mod:`dmdl.automaton.guards`) from which the factories are derived by :func:`~dmdl.automaton.guards.lower`.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dmdl.automaton.guards import Guard
+from dmdl.automaton.guards import Guard, GuardSpec, lower
 from dmdl.control.base import Controller
 from dmdl.plants.base import Plant
 
@@ -65,6 +66,27 @@ class AtomPlan:
     limit: float | None = None  # seconds of the atom's own time; past it: fault never-ended
     limit_reason: str = ""  # why the limit is what it is, for the fault message
     catch_dwell: float = DEFAULT_CATCH_DWELL_S  # seconds a hold may run outside its region, never entered
+    until: GuardSpec | None = None  # the ``until`` guard as data; make_until is derived from it
+    invariant: GuardSpec | None = None  # the invariant as data; make_invariant is derived from it
+    plant: Plant | None = None  # what a spec is lowered on (a ``near`` guard's distance)
+
+    def __post_init__(self) -> None:
+        # a factory given explicitly wins; one derived from a spec follows the spec (replace())
+        if self.until is not None and (self.make_until is None or isinstance(self.make_until, _Lowered)):
+            self.make_until = _Lowered(self.until, self.plant)
+        if self.invariant is not None and (self.make_invariant is None or isinstance(self.make_invariant, _Lowered)):
+            self.make_invariant = _Lowered(self.invariant, self.plant)
+
+
+@dataclass(frozen=True)
+class _Lowered:
+    """A factory of fresh guards lowered from one specification."""
+
+    spec: GuardSpec
+    plant: Plant | None
+
+    def __call__(self) -> Guard:
+        return lower(self.spec, self.plant)
 
 
 @dataclass

@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from dmdl.automaton import guards as G
 from dmdl.automaton.plan import DEFAULT_ATOM_LIMIT_S, AtomPlan, Plan
-from dmdl.checker.runtime import CompileError, RuntimeNames, compile_expr, defined
+from dmdl.checker.runtime import CompileError, RuntimeNames, compile_expr
 from dmdl.control import library
 from dmdl.control.certify import CertifiedRegion
 from dmdl.errors import DmdlError, did_you_mean, plural
@@ -44,7 +44,7 @@ from dmdl.parser import ast
 from dmdl.parser.diagnostics import Diagnostic, ScriptErrors
 from dmdl.parser.expr import Value, evaluate
 from dmdl.plants import CATALOGUE, model_class
-from dmdl.plants.base import Plant, wrap_angle
+from dmdl.plants.base import Plant
 
 DEFAULT_RATE_HZ = 60.0
 MAX_USES = 200_000  # expanded string length: a repeat bomb is an error, not a hang
