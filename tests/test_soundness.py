@@ -284,3 +284,18 @@ def test_the_docs_controller_table_is_the_registry() -> None:
     from dmdl.cli.controllers import markdown_table
 
     assert markdown_table() in (Path(__file__).parent.parent / "docs" / "language.md").read_text()
+
+
+def test_check_with_the_rigs_delay(tmp_path) -> None:
+    # at 15 Hz the balance passes on the sampled loop, and fails with one sample of command
+    # delay (the least rates are 6.05 Hz and 16.7 Hz: tests/test_sampled.py)
+    f = tmp_path / "slow.chor"
+    f.write_text("plant rotary_pendulum\n  input |u| <= 20 rad/s^2\n  rate 15 Hz\n"
+                 "atom b = hold up with lqr(Q = diag(1, 1, 100, 1), R = 1) for 1 s\nrun b\n")
+    run = lambda *a: subprocess.run([sys.executable, "-m", "dmdl", "check", str(f), *a],  # noqa: E731
+                                    capture_output=True, text=True, timeout=120)
+    assert run().returncode == 0
+    late = run("--delay", "1")
+    assert late.returncode == 1 and "error[unstable-sampled]" in late.stderr, late.stderr
+    bad = run("--delay", "20")
+    assert bad.returncode == 2 and "0 to 10 samples" in bad.stderr

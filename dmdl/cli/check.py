@@ -45,13 +45,24 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     p.add_argument("--automaton", action="store_true", help="print the mode graph of a valid script")
     p.add_argument("--dot", type=Path, metavar="PATH", help="write the mode graph as Graphviz to PATH")
-    p.add_argument("--delay", type=int, default=0, metavar="N", choices=range(0, 11),
+    p.add_argument("--delay", type=_delay, default=0, metavar="N",
                    help="verify the holds for a backend that applies each command N samples late "
                         "(the rig: 1; `dmdl run --device` checks with 1); default 0, the simulation")
     p.add_argument("--force", action="store_true",
                    help="let --dot replace a file that is not a DOT file dmdl wrote (never a symlink)")
     p.set_defaults(handler=run)
     return p
+
+
+def _delay(text: str) -> int:
+    """``--delay N``: a whole number of samples, 0 to 10."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of samples, got {text!r}") from None
+    if not 0 <= n <= 10:
+        raise argparse.ArgumentTypeError(f"expected 0 to 10 samples (the rig: 1), got {n}")
+    return n
 
 
 @contextlib.contextmanager
