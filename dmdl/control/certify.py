@@ -157,15 +157,7 @@ class CertifiedRegion:
     # -- membership -----------------------------------------------------------------------
 
     def _batch(self, x: ArrayLike) -> tuple[FloatArray, bool]:
-        try:
-            X = np.asarray(x, dtype=float)
-        except (TypeError, ValueError):
-            raise ShapeError(f"expected a numeric state, got {x!r}") from None
-        if X.shape == (self.n,):
-            return X.reshape(1, self.n), True
-        if X.ndim == 2 and X.shape[1] == self.n:
-            return X, False
-        raise ShapeError(f"expected x of shape ({self.n},) or (N, {self.n}), got {X.shape}")
+        return self.linear._batch(x)  # the same states, the same shape rules
 
     def deviation(self, x: ArrayLike) -> FloatArray:
         """``x - center`` with the angle coordinates wrapped to ``[-pi, pi)``; shape as ``x``."""
@@ -450,23 +442,11 @@ def cache_directory() -> str | None:
     (not symlinks) owned by this user and writable by no one else (the checks of the parser's
     cache, :func:`dmdl.parser.loader.parser_cache_file`).
     """
-    from dmdl.parser.loader import _private
+    from dmdl.parser.loader import private_cache_directory
 
-    if os.environ.get("DMDL_NO_CACHE", "0").strip() not in ("", "0") or not hasattr(os, "getuid"):
+    if os.environ.get("DMDL_NO_CACHE", "0").strip() not in ("", "0"):
         return None
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    if not os.path.isabs(base):
-        return None
-    folder = os.path.join(base, "dmdl")
-    uid = os.getuid()
-    try:
-        os.makedirs(folder, mode=0o700, exist_ok=True)
-        if not (_private(base, uid, kind=stat.S_IFDIR, private=False)
-                and _private(folder, uid, kind=stat.S_IFDIR, private=True)):
-            return None
-    except OSError:
-        return None
-    return folder
+    return private_cache_directory()
 
 
 def _cache_key(plant: Plant, linear: Region, k: FloatArray, point: FloatArray, u_eq: FloatArray,

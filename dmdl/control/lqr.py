@@ -82,6 +82,16 @@ def _symmetric(name: str, M: FloatArray, tol: float) -> FloatArray:
     return 0.5 * (M + M.T)
 
 
+def _weights(Q: ArrayLike, R: ArrayLike, n: int, m: int, tol: float) -> tuple[FloatArray, FloatArray]:
+    """The LQR weights checked: ``Q`` (n x n) symmetric ``>= 0``, ``R`` (a number or m x m)
+    symmetric ``> 0``."""
+    Q_ = _weight("Q", _square("Q", Q, n), tol, strict=False)
+    R_ = _numeric("R", R)
+    if R_.ndim == 0:
+        R_ = R_ * np.eye(m)
+    return Q_, _weight("R", _square("R", R_, m), tol, strict=True)
+
+
 def _weight(name: str, M: FloatArray, tol: float, *, strict: bool) -> FloatArray:
     """Symmetrise ``M`` and check ``M >= 0`` (or ``M > 0`` when ``strict``)."""
     M = _symmetric(name, M, tol)
@@ -216,11 +226,7 @@ def lqr(
     """
     A, B = _pair(A, B)
     n, m = B.shape
-    Q = _weight("Q", _square("Q", Q, n), tol, strict=False)
-    R_arr = _numeric("R", R)
-    if R_arr.ndim == 0:
-        R_arr = R_arr * np.eye(m)
-    R_arr = _weight("R", _square("R", R_arr, m), tol, strict=True)
+    Q, R_arr = _weights(Q, R, n, m, tol)
     _check_design(A, B, Q, tol)
     S = _solve_are(A, B, Q, R_arr)
     K = cast(FloatArray, np.linalg.solve(R_arr, B.T @ S))  # float64 in, float64 out

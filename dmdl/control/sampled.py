@@ -66,8 +66,7 @@ from dmdl.control.lqr import (
     _check_design,
     _numeric,
     _pair,
-    _square,
-    _weight,
+    _weights,
 )
 from dmdl.errors import ControlDesignError, ParameterError, ShapeError
 
@@ -269,11 +268,7 @@ def dlqr(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike | float, dt: flo
     A_, B_ = _pair(A, B)
     h, d = _dt(dt), _delay(delay)
     n, m = B_.shape
-    Q_ = _weight("Q", _square("Q", Q, n), tol, strict=False)
-    R_ = _numeric("R", R)
-    if R_.ndim == 0:
-        R_ = R_ * np.eye(m)
-    R_ = _weight("R", _square("R", R_, m), tol, strict=True)
+    Q_, R_ = _weights(Q, R, n, m, tol)
     # a stabilising continuous pair samples to a stabilising discrete one (away from the
     # pathological periods 2 pi j / |Im lam|, which the final pole check catches)
     _check_design(A_, B_, Q_, tol)

@@ -105,25 +105,42 @@ def parser_cache_file(grammar: str) -> str | None:
     (Windows) or with ``DMDL_PARSER_CACHE=0``.  The file name carries a hash of the grammar and
     Lark's version, so a new grammar never meets old tables.
     """
-    if os.environ.get("DMDL_PARSER_CACHE", "1").strip() == "0" or not hasattr(os, "getuid"):
+    if os.environ.get("DMDL_PARSER_CACHE", "1").strip() == "0":
+        return None
+    folder = private_cache_directory()
+    if folder is None:
+        return None
+    key = hashlib.sha256(f"{lark.__version__}\0{grammar}".encode()).hexdigest()[:32]
+    path = os.path.join(folder, f"parser-{key}.pickle")
+    try:
+        if os.path.lexists(path) and not _private(path, os.getuid(), kind=stat.S_IFREG, private=False):
+            return None
+    except OSError:
+        return None
+    return path
+
+
+def private_cache_directory() -> str | None:
+    """dmdl's cache directory, ``$XDG_CACHE_HOME/dmdl`` (default ``~/.cache/dmdl``), created mode
+    0700, or None: where there are no user ids (Windows), for a relative ``XDG_CACHE_HOME`` (an
+    unexpanded ~ is not a place to trust), or unless it and its parent are real directories
+    owned by this user and writable by no one else, the directory itself private.  The parser
+    tables and the certified regions (:mod:`dmdl.control.certify`) are kept there."""
+    if not hasattr(os, "getuid"):
         return None
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     if not os.path.isabs(base):
-        return None  # an unexpanded ~ or a relative setting: not a place to trust
+        return None
     folder = os.path.join(base, "dmdl")
-    key = hashlib.sha256(f"{lark.__version__}\0{grammar}".encode()).hexdigest()[:32]
-    path = os.path.join(folder, f"parser-{key}.pickle")
     uid = os.getuid()
     try:
         os.makedirs(folder, mode=0o700, exist_ok=True)
         if not (_private(base, uid, kind=stat.S_IFDIR, private=False)
                 and _private(folder, uid, kind=stat.S_IFDIR, private=True)):
             return None
-        if os.path.lexists(path) and not _private(path, uid, kind=stat.S_IFREG, private=False):
-            return None
     except OSError:
         return None
-    return path
+    return folder
 
 
 @functools.lru_cache(maxsize=1)
