@@ -24,10 +24,11 @@ A subclass provides, in the manner of scipy's ``OdeSolver``:
 
 from __future__ import annotations
 
-__all__ = ["Plant", "wrap_angle"]
+__all__ = ["Plant", "VerticalLink", "wrap_angle"]
 
 import math
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from types import MappingProxyType
 from typing import ClassVar
 
@@ -43,6 +44,24 @@ def wrap_angle(a: ArrayLike) -> FloatArray:
     """Wrap angles to ``[-pi, pi)``."""
     a = np.asarray(a, dtype=float)
     return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@dataclass(frozen=True)
+class VerticalLink:
+    """A plant's single vertical link, as the energy swing-up of Section 4.4 sees it.
+
+    ``angle`` and ``rate`` index the link's angle (0 up, pi down) and angular velocity in the
+    state; ``w0sq`` is the square of its natural frequency (the time normalisation of (4.35)), so
+    that the normalised energy ``E = (1/2) (rate / w0)^2 + cos(angle)`` is 1 upright at rest and
+    -1 hanging at rest; ``up`` and ``down`` name the plant's equilibria with the link upright and
+    hanging.
+    """
+
+    angle: int
+    rate: int
+    w0sq: float
+    up: str = "up"
+    down: str = "down"
 
 
 class Plant:
@@ -110,6 +129,17 @@ class Plant:
         return {}
 
     _jacobian = None  # optionally a method (x, u) -> (A, B)
+
+    # -- physics that controllers ask of a plant (instead of branching on its name) --------
+
+    def vertical_link(self) -> VerticalLink | None:
+        """The single vertical link that energy swing-up (4.35) drives, or None (the default)."""
+        return None
+
+    def pendulum_damping(self) -> float | None:
+        """The damping ``c`` when this plant is the damped pendulum ``xddot + c xdot + sin x = u``
+        of (2.5), the model the pulse trains of Chapter 2 are derived on; None otherwise."""
+        return None
 
     def _native_model(self) -> tuple[int, tuple[float, ...]] | None:
         """The C model of this vector field: ``(model_id, params)``, or None (integrate in Python).

@@ -50,5 +50,10 @@ class CartPendulum(Plant):
 
         return NativeModel.CART_PENDULUM, ()
 
+    def vertical_link(self):
+        from dmdl.plants.base import VerticalLink
+
+        return VerticalLink(angle=2, rate=3, w0sq=1.0)  # (3.19) is normalised: w0 = 1
+
     def _equilibria(self):
         return {"up": [0.0, 0.0, 0.0, 0.0], "down": [0.0, 0.0, np.pi, 0.0]}

@@ -45,5 +45,8 @@ class DampedPendulum(Plant):
 
         return NativeModel.PENDULUM, (self.params["damping"],)
 
+    def pendulum_damping(self):
+        return float(self.params["damping"])
+
     def _equilibria(self):
         return {"down": [0.0, 0.0], "up": [np.pi, 0.0]}

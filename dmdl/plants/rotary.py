@@ -77,5 +77,12 @@ class RotaryPendulum(Plant):
 
         return NativeModel.ROTARY_PENDULUM, (self._w0sq, self._b)
 
+    def vertical_link(self):
+        from dmdl.plants.base import VerticalLink
+
+        if not self._w0sq > 0:  # a link that does not hang down has no swing-up energy (4.35)
+            return None
+        return VerticalLink(angle=2, rate=3, w0sq=self._w0sq)
+
     def _equilibria(self):
         return {"up": [0.0, 0.0, 0.0, 0.0], "down": [0.0, 0.0, np.pi, 0.0]}
