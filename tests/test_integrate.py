@@ -134,3 +134,18 @@ def test_the_backend_names_the_stiffness_when_the_budget_runs_out(native):
     msg = str(e.value)
     assert "more than 300 integration steps" in msg and "|lambda| = 1e+09 1/s" in msg and "5 ms" in msg
     assert sim.t == 0.0 and sim.x.tolist() == [0.5, 0.0]  # a fault leaves the plant where it was
+
+
+def test_the_checked_in_dop853_tableau_is_scipys_bit_for_bit():
+    # dmdl.plants._dop853 is a copy (so that integrating imports no scipy): it must stay exact
+    from scipy.integrate import DOP853
+
+    from dmdl.plants import _dop853 as table
+
+    ns = DOP853.n_stages
+    assert table.N_STAGES == ns and table.ERROR_ESTIMATOR_ORDER == DOP853.error_estimator_order
+    for mine, theirs in [(table.A, DOP853.A[:ns, :ns]), (table.B, DOP853.B), (table.C, DOP853.C[:ns]),
+                         (table.E3, DOP853.E3), (table.E5, DOP853.E5), (table.D, DOP853.D),
+                         (table.A_EXTRA, DOP853.A_EXTRA), (table.C_EXTRA, DOP853.C_EXTRA)]:
+        assert mine.dtype == theirs.dtype and mine.shape == theirs.shape
+        assert mine.tobytes() == np.ascontiguousarray(theirs).tobytes()

@@ -33,7 +33,6 @@ from dmdl.plants.integrate import (
     STATUS_STEP_BUDGET,
     STATUS_STEP_UNDERFLOW,
     NativeIntegrator,
-    NativeModel,
     SampleIntegrator,
     native_model,
 )
@@ -53,20 +52,29 @@ def random_states(plant: Plant, rng: np.random.Generator, count: int) -> np.ndar
 
 
 def c_rhs(plant: Plant, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-    model_id, params = native_model(plant)
+    spec = native_model(plant)
     out = np.empty(plant.n_states)
-    _native.rhs(model_id, params, np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(u, dtype=float), out)
+    _native.rhs(spec.model_id, spec.params, np.ascontiguousarray(x, dtype=float),
+                np.ascontiguousarray(u, dtype=float), out)
     return out
+
+
+PENDULUM = _native.MODELS["dmdl.plants.pendulum:DampedPendulum"][0]
 
 
 # -- the tables agree ----------------------------------------------------------------------
 
 
-def test_model_ids_and_status_codes_match_the_extension():
-    by_id = {v[0]: name for name, v in _native.MODELS.items()}
-    assert sorted(by_id) == sorted(int(m) for m in NativeModel)
-    for m in NativeModel:
-        assert by_id[int(m)] == m.name.lower()
+def test_model_table_and_status_codes_match_the_extension():
+    from dmdl.plants.codegen import model_key
+
+    # one compiled model per definition in the catalogue, ids 0..N-1, with its constants' names
+    keys = {model_key(type(load(n))): load(n) for n in PLANTS}
+    assert sorted(_native.MODELS) == sorted(keys)
+    assert sorted(v[0] for v in _native.MODELS.values()) == list(range(len(keys)))
+    for key, (_, n, m, n_params, constants) in _native.MODELS.items():
+        p = keys[key]
+        assert (n, m, n_params, constants.split()) == (p.n_states, p.n_inputs, len(p.constants()), list(p.constants()))
     assert (STATUS_OK, STATUS_ERROR_NOT_FINITE, STATUS_STEP_UNDERFLOW, STATUS_STATE_NOT_FINITE, STATUS_DIVERGED,
             STATUS_STEP_BUDGET) == (
         _native.STATUS_OK, _native.STATUS_ERROR_NOT_FINITE, _native.STATUS_STEP_UNDERFLOW,
@@ -78,9 +86,9 @@ def test_every_catalogue_plant_has_a_native_model_of_its_size(name):
     p = load(name)
     spec = native_model(p)
     assert spec is not None
-    model_id, params = spec
-    (entry,) = [v for v in _native.MODELS.values() if v[0] == model_id]
-    assert entry[1:] == (p.n_states, p.n_inputs, len(params))
+    (entry,) = [v for v in _native.MODELS.values() if v[0] == spec.model_id]
+    assert entry[1:4] == (p.n_states, p.n_inputs, len(spec.params))
+    assert spec.params == tuple(p.constants().values()) and spec.origin == "catalogue"
     assert SimBackend(p, 50).integrator_kind == "native"
 
 
@@ -101,13 +109,15 @@ def test_c_vector_field_equals_the_python_one(name):
         for x, u, fb in zip(X, U, batched):
             c = c_rhs(p, x, u)
             ref = fast(x, u)  # the integrator's hot path (_f1)
-            np.testing.assert_allclose(c, ref, rtol=1e-12, atol=1e-12 * (1.0 + np.max(np.abs(ref))))
+            # the C is the scalar path traced operation for operation, built without fused
+            # multiply-adds, on the same libm: the same bits
+            assert c.tobytes() == ref.tobytes(), (x, u, c, ref)
             np.testing.assert_allclose(c, fb, rtol=1e-12, atol=1e-12 * (1.0 + np.max(np.abs(fb))))
 
 
-def test_two_link_centrifugal_flag_is_honoured():
+def test_two_link_centrifugal_terms_are_the_rotary_models_only():
     rot, cart = load("rotary_double_pendulum"), load("cart_double_pendulum")
-    assert native_model(rot)[1][-1] == 1.0 and native_model(cart)[1][-1] == 0.0
+    assert native_model(rot).model_id != native_model(cart).model_id  # one definition each
     x = np.array([0.1, 3.0, 0.4, -0.2, 2.5, 0.7])  # theta1_dot = 3: the w1^2 terms matter
     u = np.array([1.5])
     for p in (rot, cart):
@@ -119,15 +129,15 @@ def test_rhs_checks_its_arguments():
     with pytest.raises(ValueError, match="unknown native model"):
         _native.rhs(99, (), np.zeros(2), np.zeros(1), out)
     with pytest.raises(ValueError, match="takes 1 parameters"):
-        _native.rhs(int(NativeModel.PENDULUM), (), np.zeros(2), np.zeros(1), out)
+        _native.rhs(PENDULUM, (), np.zeros(2), np.zeros(1), out)
     with pytest.raises(TypeError, match="float64"):
-        _native.rhs(int(NativeModel.PENDULUM), (1.0,), np.zeros(2, dtype=np.float32), np.zeros(1), out)
+        _native.rhs(PENDULUM, (1.0,), np.zeros(2, dtype=np.float32), np.zeros(1), out)
     with pytest.raises(TypeError, match="expected 2 float64 values"):
-        _native.rhs(int(NativeModel.PENDULUM), (1.0,), np.zeros(3), np.zeros(1), out)
+        _native.rhs(PENDULUM, (1.0,), np.zeros(3), np.zeros(1), out)
     with pytest.raises(TypeError, match="writable"):
-        _native.rhs(int(NativeModel.PENDULUM), (1.0,), np.zeros(2), np.zeros(1), bytes(16))
+        _native.rhs(PENDULUM, (1.0,), np.zeros(2), np.zeros(1), bytes(16))
     with pytest.raises(ValueError, match="2 states and 1 inputs"):
-        _native.Integrator(int(NativeModel.PENDULUM), (1.0,), 4, 1)
+        _native.Integrator(PENDULUM, (1.0,), 4, 1)
 
 
 # -- the integrator ------------------------------------------------------------------------
@@ -187,7 +197,8 @@ def steps_close(a: int, b: int) -> bool:
 def test_native_and_python_advance_agree_with_a_tight_reference(name):
     p = load(name)
     x0, rate, law, _feedback = input_law(name)
-    model_id, params = native_model(p)
+    spec = native_model(p)
+    model_id, params = spec.model_id, spec.params
     py = SampleIntegrator(p.rhs())
     na = NativeIntegrator(model_id, params, p.n_states, p.n_inputs)
     assert na.h is None and py.h is None
@@ -213,7 +224,8 @@ def test_native_and_python_advance_agree_with_a_tight_reference(name):
 
 def test_step_size_is_carried_and_settable():
     p = load("rotary_double_pendulum")
-    model_id, params = native_model(p)
+    spec = native_model(p)
+    model_id, params = spec.model_id, spec.params
     py = SampleIntegrator(p.rhs(), rtol=1e-10, atol=1e-12, max_step=0.004)
     na = NativeIntegrator(model_id, params, 6, 1, rtol=1e-10, atol=1e-12, max_step=0.004)
     x = p.equilibrium("down_down") + 0.3
@@ -243,7 +255,7 @@ def test_an_imposed_step_size_is_the_first_step():
     # the first step of the next interval is the imposed size exactly (not a new starting step);
     # a double integrator with u held is a quadratic in t, which DOP853 integrates exactly
     p = load("double_integrator")
-    for integ in (NativeIntegrator(*native_model(p), 2, 1), SampleIntegrator(p.rhs())):
+    for integ in (NativeIntegrator.for_plant(p), SampleIntegrator(p.rhs())):
         integ.h = 1e-4
         x = integ.advance(0.0, np.array([0.0, 0.0]), 0.5, np.array([1.0]), keep=True)
         assert x == pytest.approx([0.125, 0.5], abs=1e-14)
@@ -254,7 +266,7 @@ def test_an_imposed_step_size_is_the_first_step():
 def test_an_empty_first_interval_learns_no_step_size(native):
     # t1 == t0 first used to set h = 0, and the next interval then never advanced
     p = load("pendulum")
-    integ = NativeIntegrator(*native_model(p), 2, 1) if native else SampleIntegrator(p.rhs())
+    integ = NativeIntegrator.for_plant(p) if native else SampleIntegrator(p.rhs())
     x = np.array([1.0, 0.0])
     np.testing.assert_array_equal(integ.advance(0.0, x, 0.0, np.zeros(1), keep=True), x)
     assert integ.h is None and integ.steps == []
@@ -280,7 +292,8 @@ def test_native_integrator_attributes_mirror_the_python_one():
 
 def test_dense_output_from_native_kept_steps_matches_a_tight_reference():
     p = load("pendulum")
-    model_id, params = native_model(p)
+    spec = native_model(p)
+    model_id, params = spec.model_id, spec.params
     py = SampleIntegrator(p.rhs(), rtol=1e-10, atol=1e-12)
     na = NativeIntegrator(model_id, params, 2, 1, rtol=1e-10, atol=1e-12)
     x0, u = np.array([1.0, 0.5]), np.array([0.3])

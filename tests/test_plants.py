@@ -562,3 +562,23 @@ def test_cli_help_and_in_process(capsys):
     assert main(["plants", "ball_beam_cart"]) == 0
     out = capsys.readouterr().out
     assert "level" in out and "flipped" in out and "m5 x5 sin x3" in out
+
+
+def test_box_least_squares_is_exact_against_scipy():
+    # stationary_residual's exact face enumeration against scipy's lsq_linear (an independent
+    # solver): never worse than it beyond rounding, always inside the box
+    from scipy.optimize import lsq_linear
+
+    from dmdl.plants.base import _box_least_squares
+
+    rng = np.random.default_rng(11)
+    for _ in range(500):
+        m, n = int(rng.integers(1, 4)), int(rng.integers(1, 7))
+        B = rng.normal(size=(n, m))
+        if rng.random() < 0.2:
+            B[:, 0] = 0.0  # an input that does not act: a rank-deficient free face
+        r, bound = 3.0 * rng.normal(size=n), rng.uniform(0.1, 2.0, size=m)
+        u = _box_least_squares(B, r, bound)
+        ref = lsq_linear(B, r, bounds=(-bound, bound), tol=1e-14).x
+        assert np.all(np.abs(u) <= bound * (1 + 1e-12))
+        assert np.linalg.norm(B @ u - r) <= np.linalg.norm(B @ ref - r) + 1e-12

@@ -6,9 +6,11 @@
  * error-controlled Dormand-Prince 8(5,3) pair, and check that the result is finite and inside
  * the divergence bound.  It is a transcription of dmdl/plants/integrate.py::SampleIntegrator
  * (same starting step, same acceptance test and error norm, same step-size factors 0.9/0.2/10,
- * same exact landing on t1 and the same carry of the step size into the next interval), and the
- * vector fields below are transcriptions of the Python models' _f1/_f, operation for operation,
- * so that the two paths agree to rounding (tests/test_native.py checks both).
+ * same exact landing on t1 and the same carry of the step size into the next interval).  The
+ * vector fields are generated from the Python models' one definition into _models.h, operation
+ * for operation, so that they return the bits of the scalar Python path (tests/test_codegen.py).
+ * A model outside the catalogue (a user plant compiled on first use) is given as the address of
+ * a function of the same signature.
  *
  * Plain CPython C API and the buffer protocol: no numpy headers, nothing needed at build time
  * beyond a C compiler.  States, inputs and outputs are C-contiguous float64 buffers.
@@ -19,160 +21,31 @@
 #include <structmember.h>
 
 #include <math.h>
+#include <stdint.h>
 #include <string.h>
 
 /* ---------------------------------------------------------------------------------------- */
 /* the plant models                                                                         */
 /* ---------------------------------------------------------------------------------------- */
 
-/* Model ids: keep in sync with dmdl.plants.integrate.NativeModel (a test compares them). */
-enum {
-    MODEL_PENDULUM = 0,
-    MODEL_DOUBLE_INTEGRATOR = 1,
-    MODEL_TORUS = 2,
-    MODEL_COUNTER = 3,
-    MODEL_CART_PENDULUM = 4,
-    MODEL_ROTARY_PENDULUM = 5,
-    MODEL_TWO_LINK = 6,
-    MODEL_BALL_BEAM_CART = 7,
-    N_MODELS
-};
+#define MAX_PARAMS 64 /* constants of one model */
+#define MAX_STATES 32 /* states of one model (rhs() works on the stack) */
 
-#define MAX_PARAMS 16
-#define PI 3.141592653589793 /* == numpy.pi == math.pi */
-
-/* dx = f(x, u; p).  x, u and dx never alias. */
-typedef void (*rhs_fn)(const double *p, const double *x, const double *u, double *dx);
-
-/* DampedPendulum._f1, p = (damping,) */
-static void
-rhs_pendulum(const double *p, const double *x, const double *u, double *dx)
-{
-    const double th = x[0], thd = x[1];
-    dx[0] = thd;
-    dx[1] = -p[0] * thd - sin(th) + u[0];
-}
-
-/* DoubleIntegrator._f, p = () */
-static void
-rhs_double_integrator(const double *p, const double *x, const double *u, double *dx)
-{
-    (void)p;
-    dx[0] = x[1];
-    dx[1] = u[0];
-}
-
-/* Torus._f: u + 0 x (the 0 x keeps a non-finite state non-finite, as in numpy), p = () */
-static void
-rhs_torus(const double *p, const double *x, const double *u, double *dx)
-{
-    (void)p;
-    dx[0] = u[0] + 0.0 * x[0];
-    dx[1] = u[1] + 0.0 * x[1];
-}
-
-/* AnalogCounter._f: -sin(2 pi x) + u, p = () */
-static void
-rhs_counter(const double *p, const double *x, const double *u, double *dx)
-{
-    (void)p;
-    dx[0] = -sin(2.0 * PI * x[0]) + u[0];
-}
-
-/* CartPendulum._f1, p = () */
-static void
-rhs_cart_pendulum(const double *p, const double *x, const double *u, double *dx)
-{
-    (void)p;
-    const double v = u[0], th2 = x[2];
-    dx[0] = x[1];
-    dx[1] = v;
-    dx[2] = x[3];
-    dx[3] = sin(th2) + v * cos(th2);
-}
-
-/* RotaryPendulum._f1, p = (_w0sq, _b) */
-static void
-rhs_rotary_pendulum(const double *p, const double *x, const double *u, double *dx)
-{
-    const double w0sq = p[0], b = p[1];
-    const double th1d = x[1], th2 = x[2], v = u[0];
-    const double s = sin(th2), c = cos(th2);
-    dx[0] = th1d;
-    dx[1] = v;
-    dx[2] = x[3];
-    dx[3] = s * c * th1d * th1d + w0sq * s - v * b * c;
-}
-
-/* TwoLinkCore.f1 (rotary double pendulum, and the cart double pendulum without the
- * centrifugal terms), p = (J2, I3, c, k2, k3, g, L1, mu2, mu3, centrifugal) */
-static void
-rhs_two_link(const double *p, const double *x, const double *u, double *dx)
-{
-    const double J2 = p[0], I3 = p[1], c = p[2], k2 = p[3], k3 = p[4], g = p[5], L1 = p[6];
-    const double mu2 = p[7], mu3 = p[8];
-    const int centrifugal = p[9] != 0.0;
-    const double w1 = x[1], q2 = x[2], w2 = x[3], q3 = x[4], w3 = x[5], v = u[0];
-    const double s2 = sin(q2), c2 = cos(q2), s3 = sin(q3), c3 = cos(q3);
-    const double sd = sin(q2 - q3), cd = cos(q2 - q3);
-    double r2 = -mu2 * w2 - c * w3 * w3 * sd + k2 * g * s2 - v * k2 * L1 * c2;
-    double r3 = -mu3 * w3 + c * w2 * w2 * sd + k3 * g * s3 - v * k3 * L1 * c3;
-    if (centrifugal) {
-        const double w1sq = w1 * w1;
-        r2 += (J2 * s2 * c2 + c * c2 * s3) * w1sq;
-        r3 += (I3 * s3 * c3 + c * s2 * c3) * w1sq;
-    }
-    const double m12 = c * cd;
-    const double det = J2 * I3 - m12 * m12;
-    dx[0] = w1;
-    dx[1] = v;
-    dx[2] = w2;
-    dx[3] = (I3 * r2 - m12 * r3) / det;
-    dx[4] = w3;
-    dx[5] = (J2 * r3 - m12 * r2) / det;
-}
-
-/* BallBeamCart._f, p = (m5, g, _m3l3, I5, I3, _Ib, _F33) */
-static void
-rhs_ball_beam_cart(const double *p, const double *x, const double *u, double *dx)
-{
-    const double m5 = p[0], g = p[1], m3l3 = p[2], I5 = p[3], I3 = p[4], Ib = p[5], F33 = p[6];
-    const double v = u[0];
-    const double x3 = x[2], w3 = x[3], x5 = x[4], w5 = x[5];
-    const double s3 = sin(x3), c3 = cos(x3);
-    /* rows 2 and 3 of (5.2): [F22 F23; F23 F33] [x3ddot; x5ddot] = u b - G - V */
-    const double r3 = v * (m5 * x5 * s3 + m3l3 * c3) - 2.0 * m5 * x5 * w3 * w5 + m3l3 * g * s3
-                      - m5 * g * x5 * c3;
-    const double r5 = -v * m5 * c3 + m5 * x5 * (w3 * w3) - m5 * g * s3;
-    const double F22 = m5 * (x5 * x5) + I5 + I3;
-    const double F23 = -Ib;
-    const double det = F22 * F33 - F23 * F23;
-    dx[0] = x[1];
-    dx[1] = v;
-    dx[2] = w3;
-    dx[3] = (F33 * r3 - F23 * r5) / det;
-    dx[4] = w5;
-    dx[5] = (F22 * r5 - F23 * r3) / det;
-}
+/* dx = f(x, u; k).  x, u and dx never alias. */
+typedef void (*rhs_fn)(const double *k, const double *x, const double *u, double *dx);
 
 typedef struct {
-    const char *name;
+    const char *key;       /* module:qualname of the class that defines the model's equations */
     rhs_fn f;
-    int n;        /* states */
-    int m;        /* inputs */
-    int n_params; /* length of the parameter vector */
+    int n;                 /* states */
+    int m;                 /* inputs */
+    int n_params;          /* length of the constant vector k */
+    const char *constants; /* the constants' names, space-separated, in the order of k */
 } ModelSpec;
 
-static const ModelSpec MODELS[N_MODELS] = {
-    [MODEL_PENDULUM] = {"pendulum", rhs_pendulum, 2, 1, 1},
-    [MODEL_DOUBLE_INTEGRATOR] = {"double_integrator", rhs_double_integrator, 2, 1, 0},
-    [MODEL_TORUS] = {"torus", rhs_torus, 2, 2, 0},
-    [MODEL_COUNTER] = {"counter", rhs_counter, 1, 1, 0},
-    [MODEL_CART_PENDULUM] = {"cart_pendulum", rhs_cart_pendulum, 4, 1, 0},
-    [MODEL_ROTARY_PENDULUM] = {"rotary_pendulum", rhs_rotary_pendulum, 4, 1, 2},
-    [MODEL_TWO_LINK] = {"two_link", rhs_two_link, 6, 1, 10},
-    [MODEL_BALL_BEAM_CART] = {"ball_beam_cart", rhs_ball_beam_cart, 6, 1, 7},
-};
+/* The catalogue's vector fields, generated from the models' one definition (their `equations`)
+ * by `python -m dmdl.plants.codegen`; defines MODELS[N_MODELS]. */
+#include "_models.h"
 
 /* ---------------------------------------------------------------------------------------- */
 /* the Dormand-Prince 8(5,3) tableau                                                        */
@@ -362,20 +235,19 @@ get_double(PyObject *obj, double *out)
     return 0;
 }
 
-/* Read a model's parameter vector (a sequence of floats) and check it against the model. */
+/* Read a parameter vector (a sequence of at most MAX_PARAMS floats) into params; -1 on error.
+ * expect >= 0: the number of parameters the model takes (the error names the model). */
 static int
-read_params(int model, PyObject *seq, double *params)
+read_params(const char *name, int expect, PyObject *seq, double *params, int *count)
 {
-    if (model < 0 || model >= N_MODELS) {
-        PyErr_Format(PyExc_ValueError, "unknown native model id (known: 0 to %d)", N_MODELS - 1);
-        return -1;
-    }
     PyObject *fast = PySequence_Fast(seq, "params: expected a sequence of floats");
     if (fast == NULL) return -1;
     Py_ssize_t k = PySequence_Fast_GET_SIZE(fast);
-    if (k != MODELS[model].n_params) {
-        PyErr_Format(PyExc_ValueError, "native model %s takes %d parameters, got %zd", MODELS[model].name,
-                     MODELS[model].n_params, k);
+    if ((expect >= 0 && k != expect) || k > MAX_PARAMS) {
+        if (expect >= 0)
+            PyErr_Format(PyExc_ValueError, "native model %s takes %d parameters, got %zd", name, expect, k);
+        else
+            PyErr_Format(PyExc_ValueError, "a compiled model takes at most %d constants, got %zd", MAX_PARAMS, k);
         Py_DECREF(fast);
         return -1;
     }
@@ -386,7 +258,42 @@ read_params(int model, PyObject *seq, double *params)
         }
     }
     Py_DECREF(fast);
+    *count = (int)k;
     return 0;
+}
+
+/* The vector field of a catalogue model (id >= 0) or of a compiled user model (id -1, address:
+ * the address of an rhs_fn); checks the sizes and reads the parameters.  -1 on error. */
+static int
+resolve_model(int model, unsigned long long address, int n, int m, PyObject *params, rhs_fn *f, double *pv,
+              int *n_params)
+{
+    if (model == -1) {
+        if (address == 0) {
+            PyErr_SetString(PyExc_ValueError, "model id -1 needs the address of a compiled vector field");
+            return -1;
+        }
+        if (n < 1 || n > MAX_STATES || m < 1 || m > MAX_STATES) {
+            PyErr_Format(PyExc_ValueError, "a compiled model has 1 to %d states and inputs, got n = %d, m = %d",
+                         MAX_STATES, n, m);
+            return -1;
+        }
+        *f = (rhs_fn)(uintptr_t)address;
+        return read_params("compiled", -1, params, pv, n_params);
+    }
+    if (model < 0 || model >= N_MODELS) {
+        PyErr_Format(PyExc_ValueError, "unknown native model id (known: 0 to %d, or -1 with an address)",
+                     N_MODELS - 1);
+        return -1;
+    }
+    const ModelSpec *spec = &MODELS[model];
+    if (n != spec->n || m != spec->m) {
+        PyErr_Format(PyExc_ValueError, "native model %s has %d states and %d inputs, got n = %d, m = %d", spec->key,
+                     spec->n, spec->m, n, m);
+        return -1;
+    }
+    *f = spec->f;
+    return read_params(spec->key, spec->n_params, params, pv, n_params);
 }
 
 /* SampleIntegrator._initial_step: Hairer-Norsett-Wanner's starting step (scipy's
@@ -599,33 +506,30 @@ static PyObject *
 Integrator_new(PyTypeObject *type, PyObject *args, PyObject *kwds)
 {
     static char *kwlist[] = {"model_id", "params", "n", "m", "rtol", "atol", "max_step", "u_max", "divergence",
-                             "max_steps", NULL};
+                             "max_steps", "address", NULL};
     int model, n, m;
     PyObject *params, *u_max = Py_None;
     double rtol = 1e-9, atol = 1e-11, max_step = INFINITY, divergence = INFINITY;
     long long max_steps = 5000;
-    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iOii|dddOdL:Integrator", kwlist, &model, &params, &n, &m, &rtol,
-                                     &atol, &max_step, &u_max, &divergence, &max_steps))
+    unsigned long long address = 0;
+    if (!PyArg_ParseTupleAndKeywords(args, kwds, "iOii|dddOdLK:Integrator", kwlist, &model, &params, &n, &m, &rtol,
+                                     &atol, &max_step, &u_max, &divergence, &max_steps, &address))
         return NULL;
     if (max_steps < 1) {
         PyErr_Format(PyExc_ValueError, "max_steps: expected a positive number of steps, got %lld", max_steps);
         return NULL;
     }
     double pv[MAX_PARAMS];
-    if (read_params(model, params, pv) < 0) return NULL;
-    const ModelSpec *spec = &MODELS[model];
-    if (n != spec->n || m != spec->m) {
-        PyErr_Format(PyExc_ValueError, "native model %s has %d states and %d inputs, got n = %d, m = %d", spec->name,
-                     spec->n, spec->m, n, m);
-        return NULL;
-    }
+    rhs_fn f;
+    int n_params;
+    if (resolve_model(model, address, n, m, params, &f, pv, &n_params) < 0) return NULL;
     Integrator *self = (Integrator *)type->tp_alloc(type, 0);
     if (self == NULL) return NULL;
     self->model = model;
-    self->f = spec->f;
+    self->f = f;
     self->n = n;
     self->m = m;
-    self->n_params = spec->n_params;
+    self->n_params = n_params;
     memcpy(self->params, pv, sizeof pv);
     self->rtol = rtol;
     self->atol = atol;
@@ -910,7 +814,38 @@ static PyMemberDef Integrator_members[] = {
     {NULL},
 };
 
+PyDoc_STRVAR(Integrator_rhs_doc,
+"rhs(x, u, out) -> None\n\n"
+"Evaluate this integrator's vector field f(x, u) into out (float64 buffers of n, m, n).");
+
+static PyObject *
+Integrator_rhs(Integrator *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 3) {
+        PyErr_Format(PyExc_TypeError, "rhs() takes 3 arguments (x, u, out), got %zd", nargs);
+        return NULL;
+    }
+    Py_buffer x, u, out;
+    if (get_f64(args[0], &x, self->n, 0, "x") < 0) return NULL;
+    if (get_f64(args[1], &u, self->m, 0, "u") < 0) {
+        PyBuffer_Release(&x);
+        return NULL;
+    }
+    if (get_f64(args[2], &out, self->n, 1, "out") < 0) {
+        PyBuffer_Release(&x);
+        PyBuffer_Release(&u);
+        return NULL;
+    }
+    self->f(self->params, (const double *)x.buf, (const double *)u.buf, self->fb); /* out may alias x */
+    memcpy(out.buf, self->fb, (size_t)self->n * sizeof(double));
+    PyBuffer_Release(&x);
+    PyBuffer_Release(&u);
+    PyBuffer_Release(&out);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef Integrator_methods[] = {
+    {"rhs", (PyCFunction)(void (*)(void))Integrator_rhs, METH_FASTCALL, Integrator_rhs_doc},
     {"advance", (PyCFunction)(void (*)(void))Integrator_advance, METH_FASTCALL, advance_doc},
     {"sample", (PyCFunction)(void (*)(void))Integrator_sample, METH_FASTCALL, sample_doc},
     {"kept", (PyCFunction)Integrator_kept, METH_NOARGS, kept_doc},
@@ -919,9 +854,10 @@ static PyMethodDef Integrator_methods[] = {
 
 PyDoc_STRVAR(Integrator_doc,
 "Integrator(model_id, params, n, m, rtol=1e-9, atol=1e-11, max_step=inf, u_max=None, divergence=inf,\n"
-"           max_steps=5000)\n\n"
+"           max_steps=5000, address=0)\n\n"
 "DOP853 over sample intervals with the input held, for one native plant model: the compiled\n"
-"twin of dmdl.plants.integrate.SampleIntegrator.");
+"twin of dmdl.plants.integrate.SampleIntegrator.  model_id -1 with address: a compiled vector\n"
+"field outside the catalogue (the address of a C function f(k, x, u, dx); params are its k).");
 
 static PyTypeObject IntegratorType = {
     PyVarObject_HEAD_INIT(NULL, 0)
@@ -953,10 +889,14 @@ native_rhs(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nargs)
     }
     long id = PyLong_AsLong(args[0]);
     if (id == -1 && PyErr_Occurred()) return NULL;
-    const int model = (id < 0 || id >= N_MODELS) ? -1 : (int)id;
+    if (id < 0 || id >= N_MODELS) {
+        PyErr_Format(PyExc_ValueError, "unknown native model id (known: 0 to %d)", N_MODELS - 1);
+        return NULL;
+    }
+    const ModelSpec *spec = &MODELS[id];
     double p[MAX_PARAMS];
-    if (read_params(model, args[1], p) < 0) return NULL;
-    const ModelSpec *spec = &MODELS[model];
+    int n_params;
+    if (read_params(spec->key, spec->n_params, args[1], p, &n_params) < 0) return NULL;
     Py_buffer x, u, out;
     if (get_f64(args[2], &x, spec->n, 0, "x") < 0) return NULL;
     if (get_f64(args[3], &u, spec->m, 0, "u") < 0) {
@@ -968,7 +908,7 @@ native_rhs(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nargs)
         PyBuffer_Release(&u);
         return NULL;
     }
-    double dx[16];
+    double dx[MAX_STATES];
     spec->f(p, (const double *)x.buf, (const double *)u.buf, dx); /* out may alias x */
     memcpy(out.buf, dx, (size_t)spec->n * sizeof(double));
     PyBuffer_Release(&x);
@@ -984,8 +924,8 @@ static PyMethodDef native_methods[] = {
 
 PyDoc_STRVAR(module_doc,
 "The compiled core of the simulated plant: DOP853 with the plant models' vector fields in C.\n\n"
-"MODELS maps a model name to (model_id, n, m, n_params); the STATUS_* constants are the\n"
-"return codes of Integrator.advance() and Integrator.sample().");
+"MODELS maps a model key (module:qualname) to (model_id, n, m, n_params, constants); the STATUS_*\n"
+"constants are the return codes of Integrator.advance() and Integrator.sample().");
 
 static struct PyModuleDef native_module = {
     PyModuleDef_HEAD_INIT,
@@ -1009,8 +949,8 @@ PyInit__native(void)
     PyObject *models = PyDict_New();
     if (models == NULL) goto fail;
     for (int k = 0; k < N_MODELS; k++) {
-        PyObject *v = Py_BuildValue("(iiii)", k, MODELS[k].n, MODELS[k].m, MODELS[k].n_params);
-        if (v == NULL || PyDict_SetItemString(models, MODELS[k].name, v) < 0) {
+        PyObject *v = Py_BuildValue("(iiiis)", k, MODELS[k].n, MODELS[k].m, MODELS[k].n_params, MODELS[k].constants);
+        if (v == NULL || PyDict_SetItemString(models, MODELS[k].key, v) < 0) {
             Py_XDECREF(v);
             Py_DECREF(models);
             goto fail;

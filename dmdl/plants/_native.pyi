@@ -9,8 +9,9 @@ from typing import final
 import numpy as np
 from numpy.typing import NDArray
 
-#: a model name -> (model_id, n, m, n_params)
-MODELS: dict[str, tuple[int, int, int, int]]
+#: a model key (module:qualname of the class defining its equations) -> (model_id, n, m, n_params,
+#: the constants' names separated by spaces)
+MODELS: dict[str, tuple[int, int, int, int, str]]
 STATUS_OK: int
 STATUS_ERROR_NOT_FINITE: int
 STATUS_STEP_UNDERFLOW: int
@@ -33,7 +34,8 @@ class Integrator:
 
     def __new__(cls, model_id: int, params: Sequence[float], n: int, m: int, rtol: float = 1e-9,
                 atol: float = 1e-11, max_step: float = ..., u_max: Sequence[float] | None = None,
-                divergence: float = ..., max_steps: int = 5000) -> Integrator: ...
+                divergence: float = ..., max_steps: int = 5000, address: int = 0) -> Integrator: ...
+    def rhs(self, x: NDArray[np.float64], u: NDArray[np.float64], out: NDArray[np.float64], /) -> None: ...
     @property
     def model_id(self) -> int: ...
     @property

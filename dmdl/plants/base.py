@@ -8,18 +8,22 @@ named equilibria and an accurate linearisation.  Subclasses are small and data-l
 A subclass provides, in the manner of scipy's ``OdeSolver``:
 
 1. ``name`` (catalogue key), ``source`` (the thesis's equation), ``description``;
-2. ``state_names``, ``angles`` (the states that live on the circle), ``input_names``;
+2. ``state_names``, ``angles`` (the states that live on the circle), ``input_names`` and
+   ``input_dimension`` (the input's unit);
 3. ``defaults``: the thesis's parameter values, every one overridable by name, and
    ``positive``: the parameters that must be > 0;
 4. ``default_u_max``: one bound per input;
-5. ``_f(x, u)``: vectorised dynamics on ``(N, n)`` states and ``(N, m)`` inputs, written with
-   numpy functions that also accept complex arrays (the linearisation uses the complex step);
-6. optionally ``_jacobian(x, u) -> (A, B)``, an analytic linearisation at one point;
-7. ``_equilibria()``: named equilibrium states (with ``u = 0``);
-8. optionally ``_native_model() -> (model_id, params)``: the same vector field in the compiled
-   core (:mod:`dmdl.plants._native`, ids in :class:`dmdl.plants.integrate.NativeModel`), which
-   the simulated backend then integrates in C.  It must mirror ``_f1``/``_f`` operation for
-   operation; ``tests/test_native.py`` checks that it does.
+5. ``equations(x, u, k, m)``: the vector field, written once (see :mod:`dmdl.plants.model`),
+   with ``constants()`` the numbers it reads as ``k`` (by default the parameters).  From it come
+   the batch path ``_f`` (numpy, complex-safe), the scalar path ``_f1`` (math), the
+   linearisation (complex step) and the compiled path (C, generated into ``_models.h`` for the
+   catalogue, compiled on first use for a user plant);
+6. ``_equilibria()``: named equilibrium states (with ``u = 0``);
+7. optionally the physics controllers ask of a plant: :meth:`vertical_link`,
+   :meth:`pendulum_damping`.
+
+A plant that cannot be written as one straight-line formula may instead override ``_f`` (and
+``_f1``, optionally ``_jacobian``); it then runs on the Python integrator.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ __all__ = ["Plant", "VerticalLink", "wrap_angle"]
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from types import MappingProxyType
+from types import MappingProxyType, SimpleNamespace
 from typing import ClassVar
 
 import numpy as np
@@ -38,6 +42,48 @@ from numpy.typing import ArrayLike, NDArray
 from dmdl.errors import ParameterError, ShapeError, UnknownNameError
 
 FloatArray = NDArray[np.float64]
+
+
+def _overrides(cls: type) -> set[str]:
+    """The names among ``_f``, ``_f1``, ``rhs`` that ``cls`` defines below :class:`Plant`."""
+    out = set()
+    for k in cls.__mro__:
+        if k is Plant:
+            break
+        out.update(a for a in ("_f", "_f1", "rhs") if a in vars(k))
+    return out
+
+
+def _box_least_squares(B: FloatArray, r: FloatArray, bound: FloatArray) -> FloatArray:
+    """``argmin ||B u - r||`` over ``|u_i| <= bound_i``, exactly, for the few inputs of a plant.
+
+    The problem is convex, so its minimum is the least-squares point of one face of the box (each
+    input free, at its lower or at its upper bound) that lies inside that face: every face is
+    tried (3^m of them) and the best feasible candidate kept.  Exact up to rounding, and with no
+    scipy.optimize import (hundreds of modules) on the checker's path; more than six inputs go
+    to ``scipy.optimize.lsq_linear``.
+    """
+    m = B.shape[1]
+    if m > 6:
+        from scipy.optimize import lsq_linear
+
+        return np.asarray(lsq_linear(B, r, bounds=(-bound, bound)).x, dtype=float)
+    import itertools
+
+    best, best_u = math.inf, np.zeros(m)
+    for face in itertools.product((0, -1, 1), repeat=m):  # 0 free, -1 lower, +1 upper
+        u = np.array([s * b for s, b in zip(face, bound)], dtype=float)
+        free = [i for i, s in enumerate(face) if s == 0]
+        if free:
+            rest = r - B @ u
+            sol = np.linalg.lstsq(B[:, free], rest, rcond=None)[0]
+            if np.any(np.abs(sol) > bound[free] * (1 + 1e-12)):
+                continue  # its least-squares point leaves the face: a smaller face holds the minimum
+            u[free] = sol
+        value = float(np.linalg.norm(B @ u - r))
+        if value < best:
+            best, best_u = value, u
+    return best_u
 
 
 def wrap_angle(a: ArrayLike) -> FloatArray:
@@ -115,6 +161,9 @@ class Plant:
         self.u_max: FloatArray = self._check_bound(self.default_u_max if u_max is None else u_max)
         self._angle_mask = np.array([s in self.angles for s in self.state_names], dtype=bool)
         self._setup()
+        consts = self.constants()
+        self._kvalues: tuple[float, ...] = tuple(float(v) for v in consts.values())
+        self._k = SimpleNamespace(**dict(zip(consts, self._kvalues)))
         self._eq: dict[str, FloatArray] = {k: np.asarray(v, dtype=float) for k, v in self._equilibria().items()}
 
     # -- what a model provides -------------------------------------------------------------
@@ -122,8 +171,25 @@ class Plant:
     def _setup(self) -> None:
         """Derive constants from ``self.params`` (called once by ``__init__``)."""
 
-    def _f(self, x: NDArray, u: NDArray) -> NDArray:  # pragma: no cover - abstract
-        raise NotImplementedError(f"{type(self).__name__} must implement _f")
+    equations: ClassVar[Callable[..., tuple[object, ...]] | None] = None
+    """The one definition of the vector field, ``equations(x, u, k, m) -> (xdot_0, ...)`` (a
+    staticmethod; see :mod:`dmdl.plants.model`)."""
+
+    def constants(self) -> Mapping[str, float]:
+        """The numbers ``equations`` reads as ``k``, derived once from ``self.params`` (default:
+        the parameters themselves).  Their order is the order of the compiled model's ``k``."""
+        return self.params
+
+    def _f(self, x: NDArray, u: NDArray) -> NDArray:
+        """``f`` on a batch: ``equations`` on the columns, with numpy (and complex arrays)."""
+        eqs = type(self).equations
+        if eqs is None:
+            raise NotImplementedError(f"{type(self).__name__} must define equations (or _f)")
+        from dmdl.plants.model import NUMPY_MATH
+
+        out = eqs(list(x.T), list(u.T), self._k, NUMPY_MATH)
+        N = x.shape[0]
+        return np.stack([np.broadcast_to(o, (N,)) for o in out], axis=1)
 
     def _equilibria(self) -> dict[str, ArrayLike]:
         return {}
@@ -141,21 +207,18 @@ class Plant:
         of (2.5), the model the pulse trains of Chapter 2 are derived on; None otherwise."""
         return None
 
-    def _native_model(self) -> tuple[int, tuple[float, ...]] | None:
-        """The C model of this vector field: ``(model_id, params)``, or None (integrate in Python).
-
-        ``params`` are the constants the C code reads, derived exactly as ``_f1``/``_f`` derive
-        them.  A plant without one (any user-defined model) uses the Python integrator.
-        """
-        return None
-
     def _f1(self, x: NDArray, u: NDArray) -> NDArray:
         """``f`` at one real state ``(n,)`` and input ``(m,)``: the integrator's hot path.
 
-        Models may override it with scalar ``math`` code, several times faster than the
-        batched numpy path for the small states of the thesis.
+        ``equations`` with Python floats and :mod:`math`, several times faster than the batched
+        numpy path for the small states of the thesis, and the same bits as the compiled path.
         """
-        return self._f(x[None, :], u[None, :])[0]
+        eqs = type(self).equations
+        if eqs is None or "_f" in _overrides(type(self)):
+            return self._f(x[None, :], u[None, :])[0]
+        from dmdl.plants.model import SCALAR_MATH
+
+        return np.array(eqs(x.tolist(), u.tolist(), self._k, SCALAR_MATH), dtype=float)
 
     # -- sizes and names -------------------------------------------------------------------
 
@@ -247,18 +310,15 @@ class Plant:
 
         Returns ``(r, u)``: the smallest ``||f(x, u)||`` over ``|u| <= u_max`` and the input that
         attains it.  The models are control affine, so this is a box-constrained linear least
-        squares problem in ``u`` (solved exactly by ``scipy.optimize.lsq_linear``).
+        squares problem in ``u``, solved exactly (:func:`_box_least_squares`).
         """
-        from scipy.optimize import lsq_linear
-
         bound = self.u_max if u_max is None else self._check_bound(u_max)
         xb, _, _ = self._batch(x, None, allow_batch=False)
         f0 = self._f(xb, np.zeros((1, self.n_inputs)))[0]
         _, B = self.linearize(xb[0], np.zeros(self.n_inputs))
         if not np.any(B):
             return float(np.linalg.norm(f0)), np.zeros(self.n_inputs)
-        sol = lsq_linear(B, -f0, bounds=(-bound, bound))
-        u = np.asarray(sol.x, dtype=float)
+        u = _box_least_squares(B, -f0, bound)
         return float(np.linalg.norm(f0 + B @ u)), u
 
     def describe(self) -> dict[str, object]:

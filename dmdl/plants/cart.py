@@ -4,8 +4,6 @@ from __future__ import annotations
 
 __all__ = ["CartPendulum"]
 
-import math
-
 import numpy as np
 
 from dmdl.plants.base import Plant
@@ -27,28 +25,12 @@ class CartPendulum(Plant):
     angles = ("theta1", "theta2")
     default_u_max = (1.0,)
 
-    def _f(self, x, u):
-        s, c = np.sin(x[:, 2]), np.cos(x[:, 2])
-        v = u[:, 0]
-        return np.stack([x[:, 1], v, x[:, 3], s + v * c], axis=1)
-
-    def _f1(self, x, u):
-        _, th1d, th2, th2d = x.tolist()
-        v = float(u[0])
-        return np.array((th1d, v, th2d, math.sin(th2) + v * math.cos(th2)))
-
-    def _jacobian(self, x, u):
-        s, c = np.sin(x[2]), np.cos(x[2])
-        A = np.zeros((4, 4))
-        A[0, 1] = A[2, 3] = 1.0
-        A[3, 2] = c - u[0] * s
-        B = np.array([[0.0], [1.0], [0.0], [c]])
-        return A, B
-
-    def _native_model(self):
-        from dmdl.plants.integrate import NativeModel
-
-        return NativeModel.CART_PENDULUM, ()
+    @staticmethod
+    def equations(x, u, k, m):
+        """(3.19): ``theta1ddot = u``, ``theta2ddot = sin theta2 + u cos theta2``."""
+        _, th1d, th2, th2d = x
+        (v,) = u
+        return (th1d, v, th2d, m.sin(th2) + v * m.cos(th2))
 
     def vertical_link(self):
         from dmdl.plants.base import VerticalLink

@@ -13,7 +13,7 @@ __all__ = ["BallBeamCart", "CartDoublePendulum"]
 import numpy as np
 
 from dmdl.plants.base import Plant
-from dmdl.plants.rotary_double import TwoLinkCore, TwoLinkPlant
+from dmdl.plants.rotary_double import TwoLinkPlant, two_link, two_link_constants
 
 
 class BallBeamCart(Plant):
@@ -73,35 +73,26 @@ class BallBeamCart(Plant):
         "parameters, input bound 10 m/s^2: choices (the thesis gives no values for this system)",
     )
 
-    def _setup(self) -> None:
+    def constants(self):
         p = self.params
-        self._Ib = p["I5"] / p["r5"]  # the rolling coupling I5 / r5
-        self._F33 = p["m5"] + p["I5"] / p["r5"] ** 2
-        self._m3l3 = p["m3"] * p["l3"]
+        return {
+            "m5": p["m5"], "g": p["g"], "m3l3": p["m3"] * p["l3"], "I5": p["I5"], "I3": p["I3"],
+            "Ib": p["I5"] / p["r5"],  # the rolling coupling I5 / r5
+            "F33": p["m5"] + p["I5"] / p["r5"] ** 2,
+        }
 
-    def _f(self, x, u):
-        p = self.params
-        m5, g = p["m5"], p["g"]
-        v = u[:, 0]
-        x3, w3, x5, w5 = x[:, 2], x[:, 3], x[:, 4], x[:, 5]
-        s3, c3 = np.sin(x3), np.cos(x3)
-        # rows 2 and 3 of (5.2): [F22 F23; F23 F33] [x3ddot; x5ddot] = u b - G - V
-        r3 = v * (m5 * x5 * s3 + self._m3l3 * c3) - 2.0 * m5 * x5 * w3 * w5 + self._m3l3 * g * s3 - m5 * g * x5 * c3
-        r5 = -v * m5 * c3 + m5 * x5 * w3**2 - m5 * g * s3
-        F22 = m5 * x5**2 + p["I5"] + p["I3"]
-        F23 = -self._Ib
-        det = F22 * self._F33 - F23 * F23  # > 0: F22 F33 - (I5/r5)^2 = (m5 x5^2 + I3) F33 + I5 m5
-        a3 = (self._F33 * r3 - F23 * r5) / det
-        a5 = (F22 * r5 - F23 * r3) / det
-        return np.stack([x[:, 1], v, w3, a3, w5, a5], axis=1)
-
-    def _native_model(self):
-        from dmdl.plants.integrate import NativeModel
-
-        p = self.params
-        return NativeModel.BALL_BEAM_CART, (
-            p["m5"], p["g"], self._m3l3, p["I5"], p["I3"], self._Ib, self._F33,
-        )
+    @staticmethod
+    def equations(x, u, k, m):
+        """(5.2), rows 2 and 3 solved by Cramer's rule: ``[F22 F23; F23 F33] [x3ddot; x5ddot] = u b - G - V``."""
+        _, x1d, x3, w3, x5, w5 = x
+        (v,) = u
+        s3, c3 = m.sin(x3), m.cos(x3)
+        r3 = v * (k.m5 * x5 * s3 + k.m3l3 * c3) - 2.0 * k.m5 * x5 * w3 * w5 + k.m3l3 * k.g * s3 - k.m5 * k.g * x5 * c3
+        r5 = -v * k.m5 * c3 + k.m5 * x5 * (w3 * w3) - k.m5 * k.g * s3
+        F22 = k.m5 * (x5 * x5) + k.I5 + k.I3
+        F23 = -k.Ib
+        det = F22 * k.F33 - F23 * F23  # > 0: F22 F33 - (I5/r5)^2 = (m5 x5^2 + I3) F33 + I5 m5
+        return (x1d, v, w3, (k.F33 * r3 - F23 * r5) / det, w5, (F22 * r5 - F23 * r3) / det)
 
     def _equilibria(self):
         return {"level": [0.0, 0.0, 0.0, 0.0, 0.0, 0.0], "flipped": [0.0, 0.0, np.pi, 0.0, 0.0, 0.0]}
@@ -157,9 +148,11 @@ class CartDoublePendulum(TwoLinkPlant):
         "p20 = p30 = L1 (m2l2 + m3 L2) m3l3 g (printed forms differ); on the cart L1 = 1",
     )
 
-    def _setup(self) -> None:
-        p = self.params
+    def constants(self):
         # L1 = 1: b2 = -(m2l2 + m3 L2) cos theta2, no arm between the input and the links
-        self._core = TwoLinkCore.from_links(p, L1=1.0, centrifugal=False)
-        self._core.check(self.name)
+        return two_link_constants(self.params, L1=1.0, plant=self.name)
 
+    @staticmethod
+    def equations(x, u, k, m):
+        """(5.6): the two links of :func:`two_link` without the centrifugal terms, ``L1 = 1``."""
+        return two_link(x, u, k, m, centrifugal=False)

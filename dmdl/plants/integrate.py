@@ -22,7 +22,7 @@ from __future__ import annotations
 
 __all__ = [
     "NativeIntegrator",
-    "NativeModel",
+    "NativeSpec",
     "SampleIntegrator",
     "StepRecord",
     "STATUS_DIVERGED",
@@ -35,9 +35,10 @@ __all__ = [
     "StepBudgetExceeded",
     "native_available",
     "native_model",
+    "native_reason",
 ]
 
-import enum
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Generic, TypeVar
@@ -46,8 +47,8 @@ import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.integrate import DOP853
 
+from dmdl.plants import _dop853 as DOP853
 from dmdl.errors import PlantFault
 
 if TYPE_CHECKING:
@@ -60,32 +61,35 @@ except ImportError:  # pragma: no cover - depends on the build
 
 _T = TypeVar("_T")
 
-_A = DOP853.A[: DOP853.n_stages, : DOP853.n_stages]
+_A = DOP853.A
 _B = DOP853.B
-_C = DOP853.C[: DOP853.n_stages]
+_C = DOP853.C
 _E3 = DOP853.E3
 _E5 = DOP853.E5
 _D = DOP853.D
 _A_EXTRA = DOP853.A_EXTRA
 _C_EXTRA = DOP853.C_EXTRA
-_N_STAGES = DOP853.n_stages
-_ERR_EXP = -1.0 / (DOP853.error_estimator_order + 1)
+_N_STAGES = DOP853.N_STAGES
+_ERR_EXP = -1.0 / (DOP853.ERROR_ESTIMATOR_ORDER + 1)
 _SAFETY, _MIN_FACTOR, _MAX_FACTOR = 0.9, 0.2, 10.0
 # the stage rows of A, trimmed once so the inner loop does no slicing of the tableau
 _A_ROWS = [np.ascontiguousarray(_A[s, :s]) for s in range(_N_STAGES)]
 
 
-class NativeModel(enum.IntEnum):
-    """The vector fields the C extension knows (ids of ``_native.MODELS``; a test compares them)."""
+@dataclass(frozen=True)
+class NativeSpec:
+    """How the compiled integrator evaluates a plant's vector field.
 
-    PENDULUM = 0  #: DampedPendulum, params (damping,)
-    DOUBLE_INTEGRATOR = 1  #: DoubleIntegrator, params ()
-    TORUS = 2  #: Torus, params ()
-    COUNTER = 3  #: AnalogCounter, params ()
-    CART_PENDULUM = 4  #: CartPendulum, params ()
-    ROTARY_PENDULUM = 5  #: RotaryPendulum, params (_w0sq, _b)
-    TWO_LINK = 6  #: TwoLinkCore, params (J2, I3, c, k2, k3, g, L1, mu2, mu3, centrifugal)
-    BALL_BEAM_CART = 7  #: BallBeamCart, params (m5, g, _m3l3, I5, I3, _Ib, _F33)
+    ``model_id`` indexes the compiled catalogue (``_native.MODELS``, generated from the models'
+    equations into ``_models.h``), or is -1 for a user plant compiled on first use, whose C
+    function is at ``address``; ``params`` is the constant vector ``k`` (:meth:`Plant.constants`);
+    ``origin`` says which: ``"catalogue"`` or the compiled library's path.
+    """
+
+    model_id: int
+    params: tuple[float, ...]
+    address: int = 0
+    origin: str = "catalogue"
 
 
 # Return codes of ``_native.Integrator.advance`` / ``.sample`` (the C enum of the same names).
@@ -311,26 +315,48 @@ def native_available() -> bool:
     return _native is not None
 
 
-def _defining_class(cls: type, attr: str) -> type:
-    return next(k for k in cls.__mro__ if attr in vars(k))
+def native_model(plant: Plant) -> NativeSpec | None:
+    """How the compiled integrator evaluates ``plant`` (see :class:`NativeSpec`), or None when it
+    must be integrated in Python (:func:`native_reason` says why)."""
+    spec = _resolve(plant)
+    return spec if isinstance(spec, NativeSpec) else None
 
 
-def native_model(plant: Plant) -> tuple[int, tuple[float, ...]] | None:
-    """The plant's C model ``(model_id, params)``, or None if it must be integrated in Python.
+def native_reason(plant: Plant) -> str:
+    """Which integrator runs ``plant`` and why, in words (for ``dmdl plants NAME``)."""
+    if os.environ.get("DMDL_NATIVE", "1").strip() == "0":
+        return "Python (DMDL_NATIVE=0)"
+    spec = _resolve(plant)
+    if isinstance(spec, NativeSpec):
+        return ("compiled (the catalogue's C, generated from its equations)" if spec.model_id >= 0
+                else f"compiled on first use from its equations ({spec.origin})")
+    return f"Python ({spec})"
 
-    None when the plant gives no ``_native_model``, and also when a subclass (or the instance)
-    overrides the Python dynamics below the class that declared the C model: the C code would
-    then integrate something other than what the plant's ``f`` says.
-    """
-    spec = plant._native_model()
-    if spec is None:
-        return None
-    owner = _defining_class(type(plant), "_native_model")
-    for attr in ("_f", "_f1", "rhs"):
-        if attr in getattr(plant, "__dict__", {}) or not issubclass(owner, _defining_class(type(plant), attr)):
-            return None
-    model_id, params = spec
-    return int(model_id), tuple(float(v) for v in params)
+
+def _resolve(plant: Plant) -> NativeSpec | str:
+    from dmdl.plants.base import _overrides
+
+    if _native is None:
+        return "the compiled core dmdl.plants._native is not built"
+    cls = type(plant)
+    if getattr(cls, "equations", None) is None:
+        return "the plant has no equations (it gives its own _f)"
+    if _overrides(cls) or any(a in getattr(plant, "__dict__", {}) for a in ("_f", "_f1", "rhs", "equations")):
+        # the compiled model would integrate the equations, not what this plant's f says
+        return "the plant overrides _f, _f1 or rhs"
+    from dmdl.plants.codegen import compiled_model, model_key
+
+    params = plant._kvalues
+    entry = _native.MODELS.get(model_key(cls))
+    if entry is not None:
+        model_id, n, m, n_params, names = entry
+        if (n, m) == (plant.n_states, plant.n_inputs) and tuple(names.split()) == tuple(plant.constants()):
+            return NativeSpec(int(model_id), params)
+        return "the compiled catalogue is stale (run `python -m dmdl.plants.codegen` and reinstall)"
+    compiled = compiled_model(plant)
+    if isinstance(compiled, str):
+        return compiled
+    return NativeSpec(-1, params, compiled.address, str(compiled.path))
 
 
 def _bounds(u_max: ArrayLike, m: int) -> list[float]:
@@ -366,7 +392,7 @@ class NativeIntegrator:
 
     Parameters
     ----------
-    model_id, params : the C model and its parameter vector (see :class:`NativeModel`)
+    model_id, params : the C model and its constant vector (see :class:`NativeSpec`)
     n, m : numbers of states and inputs
     rtol, atol, max_step, max_steps : as for :class:`SampleIntegrator`
     u_max : input bounds applied by :attr:`sample` (None: none)
@@ -386,12 +412,13 @@ class NativeIntegrator:
         u_max: ArrayLike | None = None,
         divergence: float = np.inf,
         max_steps: int = MAX_STEPS_PER_SAMPLE,
+        address: int = 0,
     ) -> None:
         if _native is None:
             raise RuntimeError("the compiled integrator dmdl.plants._native is not built")
         bounds = None if u_max is None else _bounds(u_max, m)
         self._c = _native.Integrator(int(model_id), tuple(params), n, m, rtol, atol, max_step, bounds, divergence,
-                                     int(max_steps))
+                                     int(max_steps), int(address))
         self.model_id, self.params = int(model_id), self._c.params
         self.n, self.m = n, m
         #: ``sample(t0, t1, y, u, out) -> status``: one whole sample in one C call
@@ -407,7 +434,8 @@ class NativeIntegrator:
         spec = native_model(plant)
         if spec is None:
             return None
-        return cls(spec[0], spec[1], plant.n_states, plant.n_inputs, **kwargs)  # type: ignore[arg-type]
+        return cls(spec.model_id, spec.params, plant.n_states, plant.n_inputs, address=spec.address,
+                   **kwargs)  # type: ignore[arg-type]
 
     # -- the SampleIntegrator interface ----------------------------------------------------
 
@@ -437,8 +465,7 @@ class NativeIntegrator:
     def rhs(self, x: NDArray, u: NDArray) -> NDArray:
         """The C vector field at one state and input."""
         out = np.empty(self.n)
-        _native.rhs(self.model_id, self.params, np.ascontiguousarray(x, dtype=float),
-                    np.ascontiguousarray(u, dtype=float), out)
+        self._c.rhs(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(u, dtype=float), out)
         return out
 
     def advance(self, t0: float, y0: NDArray, t1: float, u: NDArray, *, keep: bool = False) -> NDArray:

@@ -24,16 +24,10 @@ class DoubleIntegrator(Plant):
     angles = ("theta",)
     default_u_max = (1.0,)
 
-    def _f(self, x, u):
-        return np.stack([x[:, 1], u[:, 0]], axis=1)
-
-    def _jacobian(self, x, u):
-        return np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]])
-
-    def _native_model(self):
-        from dmdl.plants.integrate import NativeModel
-
-        return NativeModel.DOUBLE_INTEGRATOR, ()
+    @staticmethod
+    def equations(x, u, k, m):
+        """(2.2): ``thetaddot = u``."""
+        return (x[1], u[0])
 
     def _equilibria(self):
         return {"rest": [0.0, 0.0]}
@@ -55,16 +49,10 @@ class Torus(Plant):
     input_names = ("u1", "u2")
     default_u_max = (1.0, 1.0)
 
-    def _f(self, x, u):
-        return u[:, :2] + 0.0 * x
-
-    def _jacobian(self, x, u):
-        return np.zeros((2, 2)), np.eye(2)
-
-    def _native_model(self):
-        from dmdl.plants.integrate import NativeModel
-
-        return NativeModel.TORUS, ()
+    @staticmethod
+    def equations(x, u, k, m):
+        """``theta_i dot = u_i``; the ``0 x`` keeps a non-finite state non-finite."""
+        return (u[0] + 0.0 * x[0], u[1] + 0.0 * x[1])
 
     def _equilibria(self):
         return {"origin": [0.0, 0.0]}
@@ -84,16 +72,10 @@ class AnalogCounter(Plant):
     angles = ()
     default_u_max = (2.0,)
 
-    def _f(self, x, u):
-        return -np.sin(2.0 * np.pi * x) + u[:, :1]
-
-    def _jacobian(self, x, u):
-        return np.array([[-2.0 * np.pi * np.cos(2.0 * np.pi * x[0])]]), np.array([[1.0]])
-
-    def _native_model(self):
-        from dmdl.plants.integrate import NativeModel
-
-        return NativeModel.COUNTER, ()
+    @staticmethod
+    def equations(x, u, k, m):
+        """``xdot = -sin(2 pi x) + u``."""
+        return (-m.sin(2.0 * m.pi * x[0]) + u[0],)
 
     def _equilibria(self):
         return {"zero": [0.0], "half": [0.5], "one": [1.0]}

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 __all__ = ["DampedPendulum"]
 
-import math
-
 import numpy as np
 
 from dmdl.plants.base import Plant
@@ -28,22 +26,12 @@ class DampedPendulum(Plant):
     param_doc = {"damping": "viscous damping c (thesis: 1)"}
     default_u_max = (100.0,)
 
-    def _f(self, x, u):
-        c = self.params["damping"]
-        return np.stack([x[:, 1], -c * x[:, 1] - np.sin(x[:, 0]) + u[:, 0]], axis=1)
-
-    def _f1(self, x, u):
-        th, thd = x.tolist()
-        return np.array((thd, -self.params["damping"] * thd - math.sin(th) + float(u[0])))
-
-    def _jacobian(self, x, u):
-        c = self.params["damping"]
-        return np.array([[0.0, 1.0], [-np.cos(x[0]), -c]]), np.array([[0.0], [1.0]])
-
-    def _native_model(self):
-        from dmdl.plants.integrate import NativeModel
-
-        return NativeModel.PENDULUM, (self.params["damping"],)
+    @staticmethod
+    def equations(x, u, k, m):
+        """(2.5): ``xddot = -c xdot - sin x + u``."""
+        th, thd = x
+        (v,) = u
+        return (thd, -k.damping * thd - m.sin(th) + v)
 
     def pendulum_damping(self):
         return float(self.params["damping"])

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 __all__ = ["RotaryPendulum"]
 
-import math
-
 import numpy as np
 
 from dmdl.plants.base import Plant
@@ -46,43 +44,25 @@ class RotaryPendulum(Plant):
         "m2l2 = 0.109, not the printed 0.0109 (0.88 Hz natural frequency; b4 = -3.116 implies it)",
     )
 
-    def _setup(self):
+    def constants(self):
         p = self.params
-        self._w0sq = p["m2l2"] * p["g"] / p["I2"]  # (natural frequency)^2 of the link
-        self._b = p["m2l2"] * p["L1"] / p["I2"]
+        # w0sq: (natural frequency)^2 of the link; b: the input's coupling into the link
+        return {"w0sq": p["m2l2"] * p["g"] / p["I2"], "b": p["m2l2"] * p["L1"] / p["I2"]}
 
-    def _f(self, x, u):
-        v = u[:, 0]
-        th2, th1d = x[:, 2], x[:, 1]
-        acc2 = 0.5 * np.sin(2.0 * th2) * th1d**2 + self._w0sq * np.sin(th2) - v * self._b * np.cos(th2)
-        return np.stack([x[:, 1], v, x[:, 3], acc2], axis=1)
-
-    def _f1(self, x, u):
-        _, th1d, th2, th2d = x.tolist()
-        v = float(u[0])
-        s, c = math.sin(th2), math.cos(th2)
-        return np.array((th1d, v, th2d, s * c * th1d * th1d + self._w0sq * s - v * self._b * c))
-
-    def _jacobian(self, x, u):
-        th1d, th2, v = x[1], x[2], u[0]
-        A = np.zeros((4, 4))
-        A[0, 1] = A[2, 3] = 1.0
-        A[3, 1] = np.sin(2.0 * th2) * th1d
-        A[3, 2] = np.cos(2.0 * th2) * th1d**2 + self._w0sq * np.cos(th2) + v * self._b * np.sin(th2)
-        B = np.array([[0.0], [1.0], [0.0], [-self._b * np.cos(th2)]])
-        return A, B
-
-    def _native_model(self):
-        from dmdl.plants.integrate import NativeModel
-
-        return NativeModel.ROTARY_PENDULUM, (self._w0sq, self._b)
+    @staticmethod
+    def equations(x, u, k, m):
+        """(3.16), corrected: ``theta1ddot = u``, ``theta2ddot = sin cos theta1dot^2 + w0^2 sin - u b cos``."""
+        _, th1d, th2, th2d = x
+        (v,) = u
+        s, c = m.sin(th2), m.cos(th2)
+        return (th1d, v, th2d, s * c * th1d * th1d + k.w0sq * s - v * k.b * c)
 
     def vertical_link(self):
         from dmdl.plants.base import VerticalLink
 
-        if not self._w0sq > 0:  # a link that does not hang down has no swing-up energy (4.35)
+        if not self._k.w0sq > 0:  # a link that does not hang down has no swing-up energy (4.35)
             return None
-        return VerticalLink(angle=2, rate=3, w0sq=self._w0sq)
+        return VerticalLink(angle=2, rate=3, w0sq=self._k.w0sq)
 
     def _equilibria(self):
         return {"up": [0.0, 0.0, 0.0, 0.0], "down": [0.0, 0.0, np.pi, 0.0]}
