@@ -43,7 +43,8 @@ from dmdl.errors import DmdlError, did_you_mean, plural
 from dmdl.parser import ast
 from dmdl.parser.diagnostics import Diagnostic, ScriptErrors
 from dmdl.parser.expr import Value, evaluate
-from dmdl.plants import CATALOGUE, model_class
+from dmdl.plants import CATALOGUE, PlantEntryPointError, model_class
+from dmdl.plants import names as plant_names
 from dmdl.plants.base import Plant
 
 DEFAULT_RATE_HZ = 60.0
@@ -253,12 +254,17 @@ class _Checker:
     def check_plant(self) -> None:
         decl = self.script.plant
         name = decl.name.id
-        if name not in CATALOGUE:
-            guess = did_you_mean(name, CATALOGUE)
+        known = CATALOGUE if name in CATALOGUE else plant_names()  # entry points only when needed
+        if name not in known:
+            guess = did_you_mean(name, known)
             self.error("unknown-plant", f"unknown plant {name!r}", decl.name.span,
-                       f"did you mean {guess!r}?" if guess else f"plants: {', '.join(CATALOGUE)} (see `dmdl plants`)")
+                       f"did you mean {guess!r}?" if guess else f"plants: {', '.join(known)} (see `dmdl plants`)")
             return
-        cls = model_class(name)
+        try:
+            cls = model_class(name)
+        except PlantEntryPointError as exc:
+            self.error("bad-plugin", str(exc), decl.name.span, "`dmdl plants` lists the plants that load")
+            return
         params: dict[str, float] = {}
         seen: dict[str, ast.Span] = {}
         for kw in decl.params:

@@ -1,7 +1,8 @@
 """``dmdl plants [NAME] [--json]``: the plant catalogue, or one plant in detail.
 
 Without NAME: one row per model (states, inputs and their bounds, equilibria, the thesis's
-equation).  With NAME: its parameters with their meaning, its named equilibria, where the model
+equation, where it comes from: built in, or the package that adds it through the entry-point
+group ``dmdl.plants``).  With NAME: its parameters with their meaning, its named equilibria, where the model
 departs from the printed thesis, and the linearisation ``(A, B)`` at every equilibrium with the
 eigenvalues of ``A``.  ``--json`` prints the same content for programs.
 """
@@ -17,14 +18,16 @@ import math
 import sys
 from typing import Any
 
-import numpy as np
-from rich import box
-from rich.console import Console
-from rich.table import Table
+from typing import TYPE_CHECKING
 
 from dmdl.errors import UnknownNameError
-from dmdl.plants import load, names
-from dmdl.plants.base import Plant
+from dmdl.plants import PlantEntryPointError, ignored, load, names, origins
+
+if TYPE_CHECKING:  # numpy and rich are imported when the command runs, not by `dmdl --help`
+    import numpy as np
+    from rich.console import Console
+
+    from dmdl.plants.base import Plant
 
 EXIT_OK = 0
 EXIT_USAGE = 2  # as dmdl.cli.EXIT_USAGE; repeated to keep this module importable on its own
@@ -39,6 +42,10 @@ with dmdl.plants.load("rotary_pendulum", L1=0.5)), its equilibria, where the mod
 the printed thesis and why, and the linearisation xdot = A x + B u at each equilibrium: an
 eigenvalue of A with positive real part is an unstable direction that feedback must hold.
 
+Plants from other packages (entry-point group dmdl.plants, see docs/extending.md) are listed
+with the distribution they come from; for each plant you also see which integrator runs it
+(the compiled one, or Python and why).
+
 Conventions: rotary and cart links are 0 upright and pi hanging; the damped pendulum (2.5)
 measures its angle from the bottom.
 """
@@ -50,7 +57,8 @@ examples:
   dmdl plants --json | jq '.[].name'   machine-readable catalogue
   dmdl plants cart_pendulum --json     one plant, machine-readable
 
-exit codes: 0 ok, 2 unknown plant name (with a did-you-mean hint).
+exit codes: 0 ok, 2 unknown plant name (with a did-you-mean hint) or a plant package that does
+not load.
 """
 
 
@@ -67,7 +75,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "name",
         nargs="?",
         metavar="NAME",
-        help="a plant of the catalogue (" + ", ".join(names()) + ")",
+        help="a plant name (without NAME: list them all)",
     )
     parser.add_argument("--json", action="store_true", help="print JSON instead of tables")
     parser.set_defaults(handler=run)
@@ -78,8 +86,16 @@ def run(args: argparse.Namespace) -> int:
     """Print the catalogue or one plant; return the exit code."""
     name = getattr(args, "name", None)
     as_json = bool(getattr(args, "json", False))
+    from rich.console import Console
+
     if name is None:
-        plants = [load(n) for n in names()]
+        plants, broken = [], []
+        for n in names():
+            try:
+                plants.append(load(n))
+            except PlantEntryPointError as exc:  # one broken package does not hide the others
+                broken.append(str(exc))
+        notes = broken + ignored()
         try:
             if as_json:
                 print(json.dumps([_summary(p) for p in plants], indent=2))
@@ -87,10 +103,12 @@ def run(args: argparse.Namespace) -> int:
                 _print_catalogue(Console(), plants)
         except BrokenPipeError:
             _quiet_broken_pipe()
+        for note in notes:
+            print(f"dmdl plants: warning: {note}", file=sys.stderr)
         return EXIT_OK
     try:
         plant = load(name)
-    except UnknownNameError as exc:
+    except (UnknownNameError, PlantEntryPointError) as exc:
         print(f"dmdl plants: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
@@ -115,8 +133,14 @@ def _quiet_broken_pipe() -> None:
 
 
 def _summary(plant: Plant) -> dict[str, Any]:
+    from dmdl.plants.integrate import native_reason
+
     rec = plant.describe()
     rec["param_doc"] = {k: plant.param_doc.get(k, "") for k in plant.params}
+    origin = origins().get(plant.name)
+    rec["origin"] = str(origin) if origin else f"{type(plant).__module__}:{type(plant).__qualname__}"
+    rec["class"] = f"{type(plant).__module__}:{type(plant).__qualname__}"
+    rec["integrator"] = native_reason(plant)
     return rec
 
 
@@ -139,6 +163,8 @@ def plant_record(plant: Plant) -> dict[str, Any]:
 
 
 def _sorted_eigenvalues(A: np.ndarray) -> np.ndarray:
+    import numpy as np
+
     eig = np.linalg.eigvals(A)
     # zero out rounding dust so that "0" and pure oscillations read as such
     eig = np.where(np.abs(eig.real) < 1e-12, 1j * eig.imag, eig)
@@ -173,7 +199,9 @@ def _vector(x: np.ndarray) -> str:
 
 
 def _bounds(plant: Plant) -> str:
-    return ", ".join(f"|{n}| <= {_num(float(b))}" for n, b in zip(plant.input_names, plant.u_max))
+    unit = plant.unit_of_input()
+    return ", ".join(f"|{n}| <= {_num(float(b))}{' ' + unit if unit else ''}"
+                     for n, b in zip(plant.input_names, plant.u_max))
 
 
 def _states_short(plant: Plant) -> str:
@@ -189,14 +217,19 @@ def _states_short(plant: Plant) -> str:
 
 
 def _print_catalogue(console: Console, plants: list[Plant]) -> None:
-    table = Table(title="dmdl plant catalogue", title_justify="left")
+    from rich.table import Table
+
+    table = Table(title="dmdl plants", title_justify="left")
     table.add_column("name", no_wrap=True, style="bold")
     table.add_column("states", overflow="fold")
     table.add_column("input bound", overflow="fold")
     table.add_column("equilibria", overflow="fold")
     table.add_column("source", overflow="fold")
+    table.add_column("origin", overflow="fold")
+    where = origins()
     for p in plants:
-        table.add_row(p.name, _states_short(p), _bounds(p), ", ".join(p.equilibria), p.source)
+        table.add_row(p.name, _states_short(p), _bounds(p), ", ".join(p.equilibria), p.source,
+                      str(where.get(p.name, "?")))
     console.print(table)
     console.print("* an angle (lives on the circle).  `dmdl plants NAME` shows one plant in detail.")
 
@@ -209,7 +242,18 @@ def _docstring(plant: Plant) -> str:
 
 
 def _print_plant(console: Console, plant: Plant) -> None:
-    console.print(f"[bold]{plant.name}[/bold]: {plant.description}  (thesis {plant.source})")
+    import numpy as np
+    from rich import box
+    from rich.table import Table
+
+    from dmdl.plants.integrate import native_reason
+
+    origin = origins().get(plant.name)
+    source = f"thesis {plant.source}" if origin is None or origin.distribution == "dmdl" else plant.source
+    console.print(f"[bold]{plant.name}[/bold]: {plant.description}" + (f"  ({source})" if source else ""))
+    if origin is not None and origin.distribution != "dmdl":
+        console.print(f"from {origin} ({origin.target})", markup=False, highlight=False)
+    console.print(f"integrator: {native_reason(plant)}", markup=False, highlight=False)
     console.print()
     doc = _docstring(plant)
     if doc:

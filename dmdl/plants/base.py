@@ -135,6 +135,9 @@ class Plant:
     """The physical dimension of the inputs as (time, angle) exponents, ``(-2, 1)`` for an
     acceleration in rad/s^2; None for a normalised model whose inputs are plain numbers.  A
     script's input bound must have this dimension or be a plain number (in the plant's units)."""
+    input_unit: ClassVar[str] = ""
+    """The inputs' unit as people write it (``"V"``, ``"N m"``), for `dmdl plants`; by default the
+    unit of ``input_dimension`` (``"rad/s^2"``), or none for a normalised model."""
     departures: ClassVar[tuple[str, ...]] = ()
     """Where the model departs from the printed thesis, for docs and `dmdl plants` (listed in
     docs/plants.md, "Departures from the printed thesis")."""
@@ -321,6 +324,14 @@ class Plant:
         u = _box_least_squares(B, -f0, bound)
         return float(np.linalg.norm(f0 + B @ u)), u
 
+    def unit_of_input(self) -> str:
+        """:attr:`input_unit`, else the SI unit of :attr:`input_dimension` (``""`` if normalised)."""
+        if self.input_unit or self.input_dimension is None:
+            return self.input_unit
+        from dmdl.parser.units import Dimension
+
+        return Dimension(*self.input_dimension).unit()
+
     def describe(self) -> dict[str, object]:
         """A plain summary (for `dmdl plants` and JSON)."""
         return {
@@ -330,6 +341,7 @@ class Plant:
             "states": list(self.state_names),
             "angles": list(self.angles),
             "inputs": list(self.input_names),
+            "input_unit": self.unit_of_input(),
             "u_max": self.u_max.tolist(),
             "params": dict(self.params),
             "equilibria": {k: v.tolist() for k, v in self._eq.items()},
