@@ -32,12 +32,6 @@ else:
     from dmdl.plants.sim import SimBackend
     kind = SimBackend(load("rotary_pendulum"), 60).integrator_kind
     print("native:", Path(_native.__file__).resolve(), kind)
-try:
-    from dmdl.control import _kernels
-except ImportError:
-    print("kernels: none")
-else:
-    print("kernels:", Path(_kernels.__file__).resolve())
 from dmdl.cli import main
 raise SystemExit(main(["check", sys.argv[2]]))
 """
@@ -70,6 +64,5 @@ def test_wheel_installs_and_checks_a_script_outside_the_tree(tmp_path):
         native = [line for line in probe.stdout.splitlines() if line.startswith("native:")]
         assert native and native[0].startswith(f"native: {target.resolve()}"), probe.stdout
         assert native[0].endswith(" native"), probe.stdout
-    if importlib.util.find_spec("dmdl.control._kernels") is not None:
-        kern = [line for line in probe.stdout.splitlines() if line.startswith("kernels:")]
-        assert kern and kern[0].startswith(f"kernels: {target.resolve()}"), probe.stdout
+    # the hold's compiled kernels were dropped (issue 11): dmdl.control is pure Python
+    assert not list((target / "dmdl" / "control").glob("_kernels*")), list((target / "dmdl" / "control").iterdir())

@@ -54,13 +54,12 @@ def test_swingup_hands_off_into_the_region_and_balances(tmp_path, script, bound)
 
 
 def test_compiled_and_pure_python_paths_give_the_same_run(tmp_path, monkeypatch):
-    # the compiled integrator and hold kernels are an optimisation: DMDL_NATIVE=0 (what an
-    # install without a C compiler runs) must give the same automaton run
+    # the compiled integrator is an optimisation: DMDL_NATIVE=0 (what an install without a C
+    # compiler runs) must give the same automaton run
     try:
-        import dmdl.control._kernels  # noqa: F401
         import dmdl.plants._native  # noqa: F401
     except ImportError:
-        pytest.skip("the C extensions are not built")
+        pytest.skip("the C extension is not built")
     monkeypatch.setenv("DMDL_NATIVE", "1")
     fast, _, p1 = run_json("swingup.chor", tmp_path)
     monkeypatch.setenv("DMDL_NATIVE", "0")

@@ -18,7 +18,7 @@ from scipy.linalg import solve_continuous_are
 
 from dmdl.control.base import Controller
 from dmdl.control.swingup import EnergyControl, SwingUpPulse, link_energy
-from dmdl.errors import ParameterError, ShapeError, UnknownNameError
+from dmdl.errors import ParameterError, ShapeError
 from dmdl.plants import load
 
 CART = load("cart_pendulum")
@@ -245,8 +245,10 @@ def test_energy_control_with_arm_term_is_caught(plant, k, arm, q):
 
 
 def test_bad_input():
-    with pytest.raises(UnknownNameError, match="pendulum"):
+    # the link is asked of the plant (Plant.vertical_link()): the damped pendulum has none
+    with pytest.raises(ParameterError, match="pendulum has no single vertical link") as e:
         link_energy(load("pendulum"))
+    assert e.value.code == "wrong-plant"
     with pytest.raises(ParameterError, match="Plant"):
         SwingUpPulse("cart_pendulum")  # type: ignore[arg-type]
     with pytest.raises(ParameterError, match="delta"):
@@ -255,8 +257,9 @@ def test_bad_input():
         SwingUpPulse(CART, h=0.0)
     with pytest.raises(ParameterError, match="u_max"):
         EnergyControl(CART, u_max=float("nan"))
-    with pytest.raises(ParameterError, match="m2l2"):
+    with pytest.raises(ParameterError, match="m2l2 = -0.1 has no vertical link that hangs down") as e:
         link_energy(load("rotary_pendulum", m2l2=-0.1))
+    assert e.value.code == "wrong-plant"
     c = SwingUpPulse(CART)
     with pytest.raises(ShapeError, match=r"\(4,\)"):
         c.reset(0.0, np.zeros(3))

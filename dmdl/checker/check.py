@@ -431,7 +431,7 @@ class _Checker:
                 around = self.points[o.around.id].state
             cname = o.controller.name.id
             if cname not in library.CONTROLLERS:
-                self._unknown("controller", cname, o.controller.name.span, library.CONTROLLERS)
+                self._unknown_controller(cname, o.controller.name.span)
                 continue
             self.points[name] = PointInfo(name, around if around is not None else np.zeros(plant.n_states),
                                           o.name.span, "orbit", orbit=o)
@@ -596,7 +596,7 @@ class _Checker:
         cname = call.name.id
         cspec = library.CONTROLLERS.get(cname)
         if cspec is None:
-            self._unknown("controller", cname, call.name.span, library.CONTROLLERS)
+            self._unknown_controller(cname, call.name.span)
             info.ok = False
             return
         src = self.points[info.source] if info.source else None
@@ -615,7 +615,7 @@ class _Checker:
             return r
 
         why: str | None = None
-        if info.kind not in cspec.kinds or (cspec.plants is not None and plant.name not in cspec.plants):
+        if info.kind not in cspec.kinds or cspec.refuses_plant(plant) is not None:
             why = cspec.refuses(request({}))  # the kind and the plant: no points needed
         elif info.ok:
             why = self._refuses(cspec, request({}))  # the move itself, between its points
@@ -672,6 +672,17 @@ class _Checker:
                        f"{_fmt_bound(plant.u_max)} is empty ({why})", call.span, hint)
             info.ok = False
 
+    def _unknown_controller(self, cname: str, span: ast.Span) -> None:
+        """A controller name that is not usable: a plugin's that does not load (its error), or unknown."""
+        try:
+            library.spec(cname)
+        except library.ControllerEntryPointError as exc:
+            self.error(exc.code, str(exc), span, "`dmdl controllers` lists the controllers that load")
+            return
+        except DmdlError:
+            pass
+        self._unknown("controller", cname, span, library.CONTROLLERS)
+
     def _refuses(self, cspec: library.ControllerSpec, req: library.DesignRequest) -> str | None:
         try:
             return cspec.refuses(req)
@@ -687,7 +698,7 @@ class _Checker:
             fits = [c.name for c in library.CONTROLLERS.values() if self._refuses(c, request({})) is None]
         else:
             fits = [c.name for c in library.CONTROLLERS.values() if info.kind in c.kinds
-                    and (c.plants is None or plant.name in c.plants)]
+                    and c.refuses_plant(plant) is None]
         what = f"{info.kind} {info.source} -> {info.target}" if info.kind == "move" else f"{info.kind}"
         if fits:
             return f"controllers that can make this {what} on {plant.name}: {', '.join(fits)}"
@@ -1146,10 +1157,7 @@ _DESIGN_CACHE_SIZE = 256
 
 def _cacheable(cname: str) -> bool:
     """The built-in controllers' designs depend only on the request; a user's may not."""
-    return cname in _BUILTIN_CONTROLLERS
-
-
-_BUILTIN_CONTROLLERS = frozenset(library.CONTROLLERS)
+    return library.origin(cname) == library.BUILTIN
 
 
 def _design_key(cname: str, req: library.DesignRequest) -> tuple[Any, ...] | None:

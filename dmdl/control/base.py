@@ -16,24 +16,12 @@ from __future__ import annotations
 __all__ = ["Controller", "LinearFeedback", "wrapped_error"]
 
 import math
-import os
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 
 _PI, _TAU = math.pi, 2.0 * math.pi
-
-# The compiled per-sample kernels of the hold (dmdl/control/_kernels.c), when the package was
-# built with a C compiler and DMDL_NATIVE is not "0"; otherwise the numpy code is used.
-# (_kernels.pyi types the module for mypy, which has no "module or None" type: hence the ignores.)
-if os.environ.get("DMDL_NATIVE", "1") != "0":
-    try:
-        from dmdl.control import _kernels as kernels
-    except ImportError:  # pragma: no cover - depends on the build
-        kernels = None  # type: ignore[assignment]
-else:
-    kernels = None  # type: ignore[assignment]
 
 
 def wrapped_error(x: NDArray, point: NDArray, angle_index: tuple[int, ...]) -> NDArray[np.float64]:

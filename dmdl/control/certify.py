@@ -39,10 +39,8 @@ import time
 from typing import Any, cast
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
-from dmdl.control import base as _base
 from dmdl.control.base import wrapped_error
 from dmdl.control.roa import Region, StationarySet
 from dmdl.errors import ControlDesignError, ShapeError
@@ -152,7 +150,7 @@ class CertifiedRegion:
         self._Pw = None if self._w is None else P @ self._w
         self._wPw = 1.0 if self._w is None else float(self._w @ P @ self._w)
         self._fast = (np.ascontiguousarray(M), self._r0, tuple(int(i) for i in np.flatnonzero(self.angles)),
-                      np.ascontiguousarray(self.center, dtype=float), self.angles.astype(np.uint8))
+                      np.ascontiguousarray(self.center, dtype=float))
 
     # -- membership -----------------------------------------------------------------------
 
@@ -183,17 +181,10 @@ class CertifiedRegion:
         return float(m[0]) if single else m
 
     def guard_margin(self, x: NDArray) -> float:
-        """:meth:`margin` with ``normalized=True`` at one state, unchecked: the guard's hot path.
-
-        One compiled call (``quad`` of dmdl/control/_kernels.c) for a contiguous float64 state;
-        the numpy path otherwise.
-        """
-        M, r0, ang, c0, mask = self._fast
+        """:meth:`margin` with ``normalized=True`` at one state, unchecked: the guard's hot path."""
+        M, r0, ang, c0 = self._fast
         if self.empty:
             return float(self.margin(x, normalized=True))
-        kern = _base.kernels
-        if kern is not None and type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous:
-            return (r0 - math.sqrt(max(kern.quad(x, c0, mask, M), 0.0))) / r0
         dx = wrapped_error(np.asarray(x, dtype=float), c0, ang)
         return (r0 - math.sqrt(max(float(M.dot(dx).dot(dx)), 0.0))) / r0
 
@@ -257,6 +248,8 @@ def _zoh(A: FloatArray, B: FloatArray, dt: float) -> tuple[FloatArray, FloatArra
     n, m = B.shape
     blk = np.zeros((n + m, n + m))
     blk[:n, :n], blk[:n, n:] = A, B
+    import scipy.linalg  # here, not at the top: dmdl's start-up does without scipy
+
     E = scipy.linalg.expm(blk * dt)
     return E[:n, :n], E[:n, n:]
 
@@ -295,6 +288,8 @@ def _shift_invariant(plant: Plant, point: FloatArray, w: FloatArray, scale: Floa
 
 def _complement(w: FloatArray) -> FloatArray:
     """An orthonormal basis ``Z`` (n, n-1) of the complement of ``w``."""
+    import scipy.linalg
+
     return cast(FloatArray, scipy.linalg.null_space(w[None, :]))
 
 
@@ -324,6 +319,8 @@ def _level_bounds(linear: Region, M: FloatArray, w: FloatArray | None) -> dict[s
         Mz, Kz = M, K
         S = np.linalg.inv(M)
         free = np.zeros(n, dtype=bool)
+    import scipy.linalg
+
     lam = float(scipy.linalg.eigh(0.5 * (Kz + Kz.T), 0.5 * (Mz + Mz.T), eigvals_only=True)[-1])
     out = {"inside_L": linear.alpha0 / lam}
     diag = np.maximum(np.diag(S), 1e-300)
@@ -653,6 +650,8 @@ def _certify(plant: Plant, linear: Region, k: FloatArray, point: FloatArray, u_e
     if Q is None and float(np.max(np.linalg.eigvalsh(0.5 * (drop + drop.T)))) < 0.0:
         P, lyap_from = Kl.copy(), "K"
     else:
+        import scipy.linalg
+
         P = scipy.linalg.solve_discrete_lyapunov(Phi.T, np.eye(n) if Q is None else Q)
         P, lyap_from = 0.5 * (P + P.T), ("identity" if Q is None else Q.tolist())
     certificate: dict[str, Any] = {"rate_hz": rate, "n_samples": N, "seed": seed,
@@ -746,6 +745,8 @@ def _cross_steps(Phi: FloatArray, P: FloatArray, rate: float) -> int:
     """Samples over which the linear loop brings every start of the set to ``V <= 0.3 c``,
     clipped to 1..8 s: long enough for the cross-check's end test (``V <= 0.5 c``)."""
     lo, hi = int(_CROSS_MIN_S * rate), int(_CROSS_MAX_S * rate)
+    import scipy.linalg
+
     Pk = np.linalg.matrix_power(Phi, lo)
     steps = lo
     while steps < hi:

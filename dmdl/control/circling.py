@@ -41,14 +41,17 @@ __all__ = [
     "CIRCLING_GAMMA",
     "TRANSITION_K56",
     "top_link_energy",
+    "CIRCLING",
 ]
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dmdl.control.base import Controller
+from dmdl.control.library import ControllerSpec, Design, DesignRequest, ParamSpec, at_point, plants_named
 from dmdl.errors import ParameterError, ShapeError
 
 FloatArray = NDArray[np.float64]
@@ -250,3 +253,72 @@ class TransitionController(Controller):
         z = np.array([_wrap(x[0] - self.theta1_ref), x[1], _wrap(x[2]), x[3], _wrap(x[4] - np.pi), x[5]])
         k = self.k
         return np.array([float(k[:4] @ z[:4]) - k[4] * z[4] - k[5] * z[5]])
+
+
+# -- the controller circling of a script (declared for dmdl.control.library) --------------------
+
+
+def _circling_kwargs(req: DesignRequest) -> dict[str, Any]:
+    kw: dict[str, Any] = {}
+    orbit = req.params.get("orbit")
+    # the orbit's declaration carries the parameters that define it: merge them first
+    if orbit is not None:
+        for a in getattr(orbit.controller, "kwargs", ()):
+            from dmdl.parser.expr import evaluate
+
+            v = evaluate(a.value).data
+            kw[a.name.id] = v
+    for key in ("gamma", "k", "energy_ref", "energy_band"):
+        if req.params.get(key) is not None:
+            kw[key] = req.params[key]
+    return kw
+
+
+def _build_circling(req: DesignRequest) -> Design:
+    # the laws are written on the model of Section 3.3 (its parameters, its six states): the
+    # declaration serves plant rotary_double_pendulum only (plants_named below)
+    kw = _circling_kwargs(req)
+    params = dict(req.plant.params)
+    circ_kw: dict[str, Any] = {k: (np.asarray(v, float) if k == "k" else float(v)) for k, v in kw.items()
+                               if k in ("gamma", "k", "energy_ref", "energy_band")}
+    if "k" in circ_kw:
+        circ_kw["k"] = np.asarray(circ_kw["k"], float)[:4]
+
+    def circling() -> CirclingController:
+        return CirclingController(params=params, **circ_kw)
+
+    circling()
+    if req.kind == "circle":
+        return Design(make=circling, info=kw)
+    k6 = req.params.get("k6")
+    tol = float(req.params.get("upright_tol") or 0.3)
+
+    def transition() -> TransitionController:
+        return TransitionController(None if k6 is None else np.asarray(k6, float), circling(), upright_tol=tol)
+
+    transition()
+    return Design(make=transition, info=kw)
+
+
+def _circling_serves(req: DesignRequest) -> str | None:
+    """The transition of Section 6.3 starts from the up-down hold and ends on a circling orbit."""
+    if req.kind == "move":
+        if not at_point(req.plant, req.source, "up_down"):
+            return ("as a move it is the transition of Section 6.3, which starts from up_down (first link "
+                    "up, top link hanging): its move must begin at up_down")
+        if req.params.get("orbit") is None:
+            return "as a move it ends on a circling orbit: its target must be an `orbit ... = circling(...)`"
+    return None
+
+
+CIRCLING = ControllerSpec(
+    "circling", frozenset({"circle", "move"}),
+    {"gamma": ParamSpec("number", None, "the top link's pump gamma (Section 6.2)"),
+     "k": ParamSpec("vector", None, "gains k1..k4 of the circling law"),
+     "k6": ParamSpec("vector", None, "transition gains k1..k6 (Section 6.3)"),
+     "energy_ref": ParamSpec("number", None, "top-link energy the orbit is regulated to (J)"),
+     "energy_band": ParamSpec("number", None, "energy band of the regulation (J)"),
+     "upright_tol": ParamSpec("angle", None, "transition: switch to circling within this of upright")},
+    _build_circling, "circling orbit of the top link (Section 6.2); as a move, the transition of Section 6.3",
+    plants=plants_named("rotary_double_pendulum"),
+    moves="circle an orbit `circling(...) around up_down`; move up_down -> that orbit", serves=_circling_serves)

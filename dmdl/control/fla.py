@@ -29,6 +29,7 @@ __all__ = [
     "fla_weighted",
     "double_pendulum_weight",
     "FLAFeedback",
+    "FLA",
 ]
 
 from collections.abc import Callable
@@ -38,6 +39,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dmdl.control.base import Controller
+from dmdl.control.library import ControllerSpec, Design, DesignRequest, ParamSpec
 from dmdl.errors import ControlDesignError, ParameterError, ShapeError
 from dmdl.plants.base import Plant
 
@@ -423,3 +425,60 @@ class FLAFeedback(Controller):
         z[self.wrap] = (z[self.wrap] + np.pi) % (2.0 * np.pi) - np.pi
         a = float(np.asarray(self.alpha(z[None, :]), dtype=float).ravel()[0])
         return np.array([-a - float(self.k @ z)])
+
+
+# -- the controller fla of a script (declared for dmdl.control.library) --------------------------
+
+
+def _given_gain(req: DesignRequest, k: ArrayLike) -> FloatArray:
+    n, m = req.plant.n_states, req.plant.n_inputs
+    gain = np.atleast_2d(np.asarray(k, dtype=float))
+    if gain.shape != (m, n):
+        raise ParameterError(f"k: expected {m} x {n} gains (one per state), got shape {gain.shape}",
+                             code="wrong-shape", param="k")
+    # the scripts write the thesis's sign convention of Chapter 6, u = -k x (see docs/control.md)
+    return gain
+
+
+def _build_fla(req: DesignRequest) -> Design:
+    from dmdl.control.hold import hold_design, lyapunov_for
+    from dmdl.control.lqr import input_weight, lqr, state_weight
+
+    A, B, _ = req.linearization()
+    n = req.plant.n_states
+    W = req.params.get("W")
+    if W is None:
+        eps = float(req.params.get("eps", 1e-3))
+        W = np.diag([eps, eps] + [1.0] * (n - 2))
+    W = np.asarray(W, dtype=float)
+    A_star = fla_weighted(A, B[:, 0], W)
+    k = req.params.get("k")
+    if k is None:
+        k, _S, _E = lqr(A_star, B, state_weight(req), input_weight(req))
+    else:
+        k = _given_gain(req, k)
+    k = np.atleast_2d(k)
+    # The approximation designs the gain; the model's own linearisation decides whether the
+    # hold holds.  Re-derived from the printed A*, b and k of thesis Section 5.5 (eq. 5.47):
+    # the printed up-up k is stable on A* but not on A (3.14); see docs/control.md,
+    # "Feedback linear approximation (Section 5.3)".
+    if np.max(np.linalg.eigvals(A - B @ k).real) >= 0:
+        worst = max(np.linalg.eigvals(A - B @ k), key=lambda z: z.real)
+        raise ControlDesignError(
+            f"the gain designed on the feedback linear approximation A* does not stabilise the model's "
+            f"linearisation at the point (a closed-loop pole at {worst.real:.3g}{worst.imag:+.3g}j); "
+            "try eps = 1 (the unweighted projection of Cor. 5.3.1) or other weights", code="not-stabilising")
+    design = hold_design(req, k, lyapunov_for(A, B, k), A=A, B=B)
+    design.info["A_star"] = A_star
+    return design
+
+
+FLA = ControllerSpec(
+    "fla", frozenset({"hold"}),
+    {"k": ParamSpec("vector", None, "gain of u = -k dx on the approximation (default: LQR on A*)"),
+     "W": ParamSpec("matrix", None, "weight of (5.47) (default diag(eps, eps, 1, ...))"),
+     "eps": ParamSpec("number", 1e-3, "the weight of theta1, theta1_dot in W (1: unweighted, Cor. 5.3.1)"),
+     "Q": ParamSpec("matrix", None, "LQR state weight when k is not given"),
+     "R": ParamSpec("matrix", None, "LQR input weight when k is not given")},
+    _build_fla, "feedback linear approximation A* = (I - bb'W/(b'Wb)) A (5.47), then linear feedback",
+    moves="holds a point of a plant with two or more states (the approximation of Section 5.3)")

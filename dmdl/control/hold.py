@@ -13,20 +13,26 @@ moved to the turn nearest the entry state, and from then on the error is the pla
 from that copy of the point.  Wrapping at every sample would make the law jump by ``k_i 2 pi``
 whenever an error passed +-pi, which on a rig sent the arm, whose rest position is free, on to
 the next turn and the next, until it left the board's range.
+
+Every hold controller a script names (``lqr``, ``dlqr``, ``thesis_riccati``, ``fla``,
+``min_gain``, ``affine`` as a hold, and a package's own) is designed through
+:func:`hold_design`: its gain checked on the sampled loop, its region ``L`` and the certified
+region inside it, and a factory of :class:`HoldController`.
 """
 
 from __future__ import annotations
 
-__all__ = ["HoldController"]
+__all__ = ["HoldController", "hold_design", "lyapunov_for"]
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from dmdl.control import base
 from dmdl.control.base import Controller, wrapped_error
 from dmdl.control.certify import CertifiedRegion
+from dmdl.control.library import Design, DesignRequest
+from dmdl.errors import ControlDesignError, plural
 
 if TYPE_CHECKING:
     from dmdl.control.roa import Region
@@ -62,14 +68,8 @@ class HoldController(Controller):
         self.region = region
         self.v = np.zeros(k.shape[0])
         self._bias = self.u_eq + self.v
-        self._bias0 = float(self._bias[0])
         self._center: NDArray | None = None  # the point on the entry state's turn (set at reset)
         self._caught = True  # in the certified region when the law was chosen (see _reset)
-        # one input and the compiled kernel: the law is one call (see __call__)
-        self._fast = None
-        if base.kernels is not None and k.shape[0] == 1:
-            self._fast = (np.ascontiguousarray(self.point), self.angles.astype(np.uint8),
-                          np.ascontiguousarray(k[0]))
 
     def _dx(self, x: NDArray) -> NDArray:
         return wrapped_error(x, self.point, self._angle_index)
@@ -86,7 +86,6 @@ class HoldController(Controller):
             r.guard_margin(np.ascontiguousarray(x, dtype=float)) >= -_CATCH_SLACK
         self._choose_v(x)
         self._bias = self.u_eq + self.v  # the law's constant part, fixed for the mode
-        self._bias0 = float(self._bias[0])
         # the point's copy on the entry state's turn; no wrapping until the next reset
         center = self.point.copy()
         xs = np.asarray(x, dtype=float)
@@ -94,8 +93,6 @@ class HoldController(Controller):
             if np.isfinite(xs[i]):
                 center[i] += 2.0 * np.pi * np.round((xs[i] - self.point[i]) / (2.0 * np.pi))
         self._center = center
-        if self._fast is not None:
-            self._fast = (np.ascontiguousarray(center), np.zeros(center.shape, np.uint8), self._fast[2])
 
     def _choose_v(self, x: NDArray) -> None:
         self.v = np.zeros(self.n_inputs)
@@ -139,13 +136,102 @@ class HoldController(Controller):
             assert isinstance(r, CertifiedRegion)
             if r.guard_margin(np.ascontiguousarray(xs)) >= 0.0:
                 self._reset(xs)
-        fast = self._fast
-        if fast is not None and type(x) is np.ndarray and x.dtype == np.float64 and x.flags.c_contiguous:
-            # the executor's hot path: one compiled call, the law does not depend on t
-            return np.array((base.kernels.affine(x, fast[0], fast[1], fast[2], self._bias0),))
         return super().__call__(t, x)
 
     def _u(self, t: float, x: NDArray) -> NDArray:
         center = self._center
         dx = self._dx(x) if center is None else x - center  # before any reset: wrapped
         return self._bias - self.k.dot(dx)
+
+
+# -- the design of a hold (every hold controller goes through hold_design) ----------------------
+
+
+def lyapunov_for(A: NDArray, B: NDArray, k: NDArray) -> NDArray:
+    """A Lyapunov matrix of ``A - Bk``: ``(A - Bk)'P + P(A - Bk) = -I``, for the region ``L`` of
+    Thm 4.1.2 of a gain that is not a Riccati design; a :class:`~dmdl.errors.ControlDesignError`
+    ``not-stabilising`` when ``A - Bk`` is not Hurwitz."""
+    from scipy.linalg import solve_continuous_lyapunov
+
+    Acl = A - B @ k
+    poles = np.linalg.eigvals(Acl)
+    if np.max(poles.real) >= 0:
+        worst = max(poles, key=lambda z: z.real)
+        raise ControlDesignError(
+            f"the gain does not stabilise the point: the linearisation's closed loop has a pole at "
+            f"{worst.real:.4g}{worst.imag:+.4g}j", code="not-stabilising")
+    P = solve_continuous_lyapunov(Acl.T, -np.eye(A.shape[0]))
+    return 0.5 * (P + P.T)
+
+
+def _verify_sampled(req: DesignRequest, A: NDArray, B: NDArray, k: NDArray, sampled_design: bool) -> dict[str, Any]:
+    """The hold's law as the executor runs it, at ``req.rate_hz`` with ``req.delay_samples``
+    (:mod:`dmdl.control.sampled`); a :class:`ControlDesignError` ``unstable-sampled`` if it fails."""
+    from dmdl.control.sampled import MAX_RATE_HZ, SIGMA_MIN, min_rate, sampled_loop
+
+    rate, delay = float(req.rate_hz), int(req.delay_samples)
+    loop = sampled_loop(A, B, k, 1.0 / rate, delay)
+    info = {"rho": loop.rho, "rate_hz": rate, "delay": delay}
+    if loop.passes:
+        return info
+    late = f" with the command applied {plural(delay, 'sample')} late" if delay else ""
+    fix = min_rate(A, B, k, delay, lo=rate) if rate < MAX_RATE_HZ else None
+    hints = [f"it works from {fix:g} Hz" if fix is not None else
+             f"no rate up to {MAX_RATE_HZ:g} Hz makes it work (the continuous design decays too slowly)"]
+    if not sampled_design:
+        hints.append("or design the hold for the sampled loop with dlqr(Q = ..., R = ...)")
+    raise ControlDesignError(
+        f"the law run sample-and-hold at {rate:g} Hz{late} diverges from the point: the sampled loop's "
+        f"spectral radius is {loop.rho:.4g} (at most {loop.rho_max:.6g} passes, a decay of {SIGMA_MIN:g}/s); "
+        + ", ".join(hints), code="unstable-sampled")
+
+
+def hold_design(req: DesignRequest, k: NDArray, lyap: NDArray | None, *, thesis: bool = False,
+                A: NDArray | None = None, B: NDArray | None = None, sampled_design: bool = False) -> Design:
+    """The hold ``u = u_eq - k (x - x*) + v`` of ``req.target`` with its region, once its law is
+    verified on the sampled loop the executor runs.
+
+    Every hold controller ends here, built-in or not.  The law is checked at the script's rate
+    and delay (``unstable-sampled``, docs/control.md "Sampled holds"); ``lyap`` is the matrix
+    ``K`` of the region ``L = union of E(K, v)`` (Thm 4.1.2), the Riccati solution or
+    :func:`lyapunov_for` of the gain (None: no region), and ``thesis`` says that ``k = b'K`` is
+    the thesis's gain (4.4) of that ``K``, so that ``alpha_v`` is (4.27); the region guards and
+    invariants use is the one certified on the nonlinear, saturated, sampled loop inside ``L``
+    (:func:`~dmdl.control.certify.certified_region`), with ``L`` kept in ``info["region_linear"]``.
+
+    Parameters
+    ----------
+    req : the design request (plant, target, bound, rate, delay, feed-forward)
+    k : (m, n) gain of ``u = -k dx``
+    lyap : (n, n) the region's ``K``, or None
+    A, B : the linearisation at the target, when the caller already has it
+    sampled_design : the gain was designed for the sampled loop (``dlqr``): the hint then does
+        not suggest ``dlqr``
+    """
+    from dmdl.control.certify import certified_region
+    from dmdl.control.roa import region_of_attraction
+
+    plant = req.plant
+    if A is None or B is None:
+        A, B, _ = req.linearization()
+    sampled = _verify_sampled(req, A, B, k, sampled_design)
+    u_eq = np.zeros(plant.n_inputs) if req.u_eq is None else req.u_eq
+    linear: Region | None = None
+    if lyap is not None:
+        linear = region_of_attraction(
+            A, B, lyap, req.u_max, center=req.target, angles=plant.angle_mask, u_eq=u_eq,
+            gain=None if thesis else k,
+        )
+    region: Region | CertifiedRegion | None = linear
+    if linear is not None and not linear.empty:
+        # the region guards and invariants use: certified on the nonlinear, saturated, sampled
+        # loop (dmdl/control/certify.py); L of Thm 4.1.2 stays in info["region_linear"]
+        region = certified_region(plant, linear, k, req.target, u_eq, req.rate_hz)
+    poles = np.linalg.eigvals(A - B @ k)
+    point = req.target.copy()
+    angles = plant.angle_mask
+    return Design(
+        make=lambda: HoldController(k, point, u_eq=u_eq, angles=angles, region=region),
+        region=region,
+        info={"gain": k, "poles": poles, "A": A, "B": B, "sampled": sampled, "region_linear": linear},
+    )

@@ -1,47 +1,195 @@
-"""The controllers a script can name, with their parameters, and how each is designed.
+"""The controller registry: every controller a script can name after ``with``.
 
-``atom balance = hold up with lqr(Q = diag(1, 1, 100, 1), R = 1)`` names the controller
-``lqr`` with two parameters.  This registry says which atom kinds each controller serves,
-which parameters it takes (with their dimension and default), and how it is designed on the
-plant model at the atom's points: the checker validates a script against it (unknown
-controllers and parameters with did-you-mean, dimensions, shapes) and the executor gets
-ready-made controller factories from it.
+``atom balance = hold up with lqr(Q = diag(1, 1, 100, 1), R = 1)`` names the controller ``lqr``
+with two parameters.  Each controller is declared once, next to its mathematics, by a
+:class:`ControllerSpec`: its name, the atom kinds it serves, its typed parameters (kind, unit,
+default, validation), the plants it serves (by name, or by what the plant provides, such as
+:meth:`~dmdl.plants.base.Plant.vertical_link`), the moves it makes, and its builder
+``build(req: DesignRequest) -> Design``, which designs it on the plant model at the atom's
+points.  The built-in declarations live in :mod:`dmdl.control.lqr` (``lqr``,
+``thesis_riccati``), :mod:`dmdl.control.sampled` (``dlqr``), :mod:`dmdl.control.fla`,
+:mod:`dmdl.control.mingain`, :mod:`dmdl.control.affine`, :mod:`dmdl.control.swingup`
+(``swingup``, ``energy``), :mod:`dmdl.control.pulses` (``dumbbell``, ``bean``) and
+:mod:`dmdl.control.circling`.
+
+This module is the registry itself: lookup (:func:`spec`, :data:`CONTROLLERS`), listing
+(:func:`names`, :func:`origin`), :func:`register` for a controller defined in Python, and the
+entry-point group ``dmdl.controllers`` through which an installed package adds controllers
+(docs/control.md, "Adding a controller").  The checker validates a script against the
+declarations (unknown controllers and parameters with did-you-mean, dimensions, shapes, what
+each serves) and the executor gets ready-made controller factories from the builders.
+
+Everything is loaded on first need: importing this module imports no controller module; a
+built-in's module is imported when that controller is first looked up; the entry points are
+read when a name that is not built in is looked up or when the controllers are listed, and each
+one is imported when it is first used.
 """
 
 from __future__ import annotations
 
-__all__ = ["ParamSpec", "ControllerSpec", "DesignRequest", "Design", "CONTROLLERS", "design", "spec", "serving"]
+__all__ = [
+    "ATOM_KINDS",
+    "PARAM_UNITS",
+    "BUILTIN",
+    "ENTRY_POINT_GROUP",
+    "ControllerEntryPointError",
+    "ParamSpec",
+    "PlantRule",
+    "ControllerSpec",
+    "DesignRequest",
+    "Design",
+    "CONTROLLERS",
+    "controller",
+    "plants_named",
+    "register",
+    "unregister",
+    "spec",
+    "names",
+    "origin",
+    "ignored",
+    "rescan",
+    "design",
+    "serving",
+    "at_point",
+]
 
-from collections.abc import Callable
+import re
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from dmdl.control.base import Controller
-from dmdl.control.hold import HoldController
-from dmdl.control.lqr import lqr, thesis_gain, thesis_riccati
-from dmdl.control.certify import CertifiedRegion, certified_region
-from dmdl.control.roa import Region, region_of_attraction
-from dmdl.control.sampled import MAX_RATE_HZ, SIGMA_MIN, dlqr, min_rate, sampled_loop
-from dmdl.errors import ControlDesignError, ParameterError, UnknownNameError, plural
-from dmdl.plants.base import Plant
+from dmdl.errors import ControlDesignError, DmdlError, ParameterError, UnknownNameError
+
+if TYPE_CHECKING:
+    from dmdl.control.base import Controller
+    from dmdl.control.certify import CertifiedRegion
+    from dmdl.control.roa import Region
+    from dmdl.plants.base import Plant
+
+#: the atom kinds of the language (docs/language.md, "Atoms")
+ATOM_KINDS: frozenset[str] = frozenset({"hold", "move", "turn", "circle", "affine"})
+#: the parameter kinds, each with the SI unit its value reaches the builder in (the checker
+#: converts ``500 ms`` to 0.5, ``5 deg`` to rad, ``2 kHz`` to Hz); "" for a plain number or array
+PARAM_UNITS: Mapping[str, str] = {
+    "number": "", "int": "", "time": "s", "frequency": "Hz", "angle": "rad", "vector": "", "matrix": "",
+    "names": "",  # an output map of state names, y = (theta1, theta2): the builder gets their indices
+}
+#: the origin of the controllers dmdl itself declares
+BUILTIN = "built-in"
+#: the entry-point group through which other packages add controllers
+ENTRY_POINT_GROUP = "dmdl.controllers"
+
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
+
+
+class ControllerEntryPointError(DmdlError, ImportError):
+    """A controller added through the ``dmdl.controllers`` entry points cannot be used."""
+
+    default_code = "bad-plugin"
+
+
+# -- declarations -----------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
 class ParamSpec:
-    """A controller parameter: ``kind`` is number, int, time, frequency, angle, vector, matrix."""
+    """A controller parameter.
+
+    Parameters
+    ----------
+    kind : str
+        number, int, time, frequency, angle, vector, matrix, or names (an output map of state
+        names); the script's value must have this dimension and shape, and reaches the builder
+        in the unit :attr:`unit` (a time in s, an angle in rad, a frequency in Hz).
+    default : optional
+        The value when the script leaves the parameter out; None: the builder decides (say how
+        in ``doc``).
+    doc : str
+        What it is, for ``dmdl controllers NAME`` and the checker's hints.
+    required : bool
+        The script must give it (``missing-parameter``).
+    check : callable, optional
+        ``check(value) -> None | str``: None when a given value is acceptable, else why not; the
+        design then fails with ``bad-parameter``, located at the parameter.
+    """
 
     kind: str
     default: Any = None
     doc: str = ""
     required: bool = False
+    check: Callable[[Any], str | None] | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in PARAM_UNITS:
+            raise ParameterError(f"a controller parameter's kind is one of {', '.join(PARAM_UNITS)}, "
+                                 f"not {self.kind!r}", code="bad-controller")
+
+    @property
+    def unit(self) -> str:
+        """The SI unit the builder gets the value in ("" for a plain number or array)."""
+        return PARAM_UNITS[self.kind]
+
+
+@dataclass(frozen=True)
+class PlantRule:
+    """The plants a controller serves: a predicate on the plant, and the same in words.
+
+    A controller that needs some physics of the plant asks for it through the plant's methods
+    (:meth:`~dmdl.plants.base.Plant.vertical_link`, :meth:`~dmdl.plants.base.Plant.pendulum_damping`),
+    and its rule accepts the plants that provide it; one that is specific to one model's
+    parameters says so with :func:`plants_named`.
+
+    Parameters
+    ----------
+    text : str
+        Which plants, in words (``dmdl controllers`` and the refusals): "plants with a single
+        vertical link (`Plant.vertical_link()`)".
+    accepts : callable
+        ``accepts(plant) -> bool``.
+    names : frozenset of str, optional
+        For a rule by name (:func:`plants_named`), the names.
+    reason : callable, optional
+        ``reason(controller, plant) -> str``, the sentence that refuses a plant; by default
+        ``"{controller} is for {text}, not {plant.name}"``.
+    """
+
+    text: str
+    accepts: Callable[[Plant], bool]
+    names: frozenset[str] | None = None
+    reason: Callable[[str, Plant], str] | None = None
+
+    def refuses(self, controller: str, plant: Plant) -> str | None:
+        """Why ``controller`` cannot serve ``plant`` under this rule, or None."""
+        try:
+            if self.accepts(plant):
+                return None
+            if self.reason is not None:
+                return self.reason(controller, plant)
+        except Exception as exc:  # noqa: BLE001 - a predicate that cannot judge the plant refuses it
+            return f"{controller} cannot judge plant {plant.name}: {type(exc).__name__}: {exc}"
+        return f"{controller} is for {self.text}, not {plant.name}"
+
+
+def plants_named(*plant_names: str) -> PlantRule:
+    """The rule of a controller that serves the plants of these names only: one whose law is
+    specific to a model's parameters (the circling law of Section 6.2, on
+    ``rotary_double_pendulum``)."""
+    if not plant_names or not all(isinstance(n, str) and n for n in plant_names):
+        raise ParameterError("plants_named: expected one or more plant names", code="bad-controller")
+    ns = frozenset(plant_names)
+    return PlantRule(" and ".join(f"plant {n}" for n in sorted(ns)), lambda plant: plant.name in ns, names=ns)
 
 
 @dataclass
 class DesignRequest:
-    """What a design gets: the plant, the atom kind, its points, the bound, the rate, parameters."""
+    """What a design gets: the plant, the atom kind, its points, the bound, the rate, parameters.
+
+    ``params`` holds every declared parameter (the script's value converted to the parameter's
+    unit, else its default) and, for a move onto an orbit, ``orbit`` (the orbit's declaration).
+    """
 
     plant: Plant
     kind: str
@@ -55,6 +203,18 @@ class DesignRequest:
     #: samples between computing a command and the plant receiving it (a rig's link latency)
     delay_samples: int = 0
 
+    def linearization(self) -> tuple[NDArray, NDArray, NDArray]:
+        """``(A, B, u_eq)``: the plant's Jacobians at the target under its feed-forward ``u_eq``."""
+        u_eq = np.zeros(self.plant.n_inputs) if self.u_eq is None else self.u_eq
+        A, B = self.plant.linearize(self.target, u_eq)
+        return A, B, u_eq
+
+    def scalar_bound(self) -> float:
+        """The input bound of a plant with one input (a :class:`ParameterError` otherwise)."""
+        if self.plant.n_inputs != 1:
+            raise ParameterError(f"{self.plant.name} has {self.plant.n_inputs} inputs; this controller drives one")
+        return float(self.u_max[0])
+
 
 @dataclass
 class Design:
@@ -67,616 +227,470 @@ class Design:
 
 @dataclass(frozen=True)
 class ControllerSpec:
-    """A controller a script can name.
+    """The declaration of a controller a script can name.
 
-    ``plants`` are the plants it serves (None: every plant); ``moves`` says in words which
-    moves it makes (for `dmdl controllers` and hints); ``serves(req)`` decides for one atom:
-    None when the controller can make it, else the reason it cannot (checked before the design,
-    so that a swing-up asked to go from up to down is refused rather than run forever).
+    Parameters
+    ----------
+    name : str
+        What a script writes after ``with``: ASCII letters, digits and ``_``, not a reserved word.
+    kinds : frozenset of str
+        The atom kinds it serves (hold, move, turn, circle, affine).
+    params : mapping of str to ParamSpec
+        Its parameters, in the order ``dmdl controllers`` shows them.
+    build : callable
+        ``build(req: DesignRequest) -> Design``: the design on the model.  It raises a
+        :class:`~dmdl.errors.DmdlError` (``ParameterError`` with ``param=``, ``ControlDesignError``
+        with a ``code=``) for what the script asks that it cannot make; the checker locates it.
+    doc : str
+        What it is, in one line.
+    plants : PlantRule, optional
+        The plants it serves (None: every plant); a collection of names is turned into
+        :func:`plants_named`.
+    moves : str
+        Which moves (or holds, turns, orbits) it makes, in words, for ``dmdl controllers``.
+    serves : callable, optional
+        ``serves(req) -> None | str``: for one atom, None when the controller can make it, else
+        the reason it cannot (checked before the design, so that a swing-up asked to go from up to
+        down is refused rather than run forever).
     """
 
     name: str
     kinds: frozenset[str]
-    params: dict[str, ParamSpec]
+    params: Mapping[str, ParamSpec]
     build: Callable[[DesignRequest], Design]
     doc: str
-    plants: frozenset[str] | None = None
+    plants: PlantRule | None = None
     moves: str = ""
     serves: Callable[[DesignRequest], str | None] | None = None
+
+    def __post_init__(self) -> None:
+        def bad(what: str) -> ParameterError:
+            return ParameterError(f"controller declaration {self.name!r}: {what}", code="bad-controller")
+
+        if not isinstance(self.name, str) or not _NAME.match(self.name):
+            raise bad("the name must be ASCII letters, digits and _, not starting with a digit")
+        kinds = frozenset([self.kinds] if isinstance(self.kinds, str) else self.kinds)
+        if not kinds or not kinds <= ATOM_KINDS:
+            raise bad(f"kinds must be some of {', '.join(sorted(ATOM_KINDS))}, got {sorted(kinds)}")
+        object.__setattr__(self, "kinds", kinds)
+        params = dict(self.params)
+        for pname, p in params.items():
+            if not isinstance(pname, str) or not _NAME.match(pname):
+                raise bad(f"parameter name {pname!r} is not a name a script can write")
+            if not isinstance(p, ParamSpec):
+                raise bad(f"parameter {pname} is declared by a {type(p).__name__}, not a ParamSpec")
+        object.__setattr__(self, "params", params)
+        if not callable(self.build):
+            raise bad("build must be a function build(req: DesignRequest) -> Design")
+        if not isinstance(self.doc, str) or not self.doc.strip():
+            raise bad("doc must say in one line what the controller is")
+        if not isinstance(self.moves, str) or not self.moves.strip():
+            raise bad("moves must say in words which moves (holds, turns...) it makes")
+        plants: Any = self.plants
+        if plants is not None and not isinstance(plants, PlantRule):
+            if isinstance(plants, str):
+                plants = (plants,)
+            try:
+                plants = plants_named(*plants)
+            except (TypeError, ParameterError):
+                raise bad("plants must be a PlantRule, plant names, or None (every plant)") from None
+            object.__setattr__(self, "plants", plants)
+        if self.serves is not None and not callable(self.serves):
+            raise bad("serves must be a function serves(req) -> None or the reason it cannot")
+
+    def refuses_plant(self, plant: Plant) -> str | None:
+        """Why this controller cannot serve ``plant``, or None (its :class:`PlantRule`)."""
+        return None if self.plants is None else self.plants.refuses(self.name, plant)
 
     def refuses(self, req: DesignRequest) -> str | None:
         """Why this controller cannot serve ``req`` (its plant, kind or points), or None."""
         if req.kind not in self.kinds:
             return f"{self.name} serves {', '.join(sorted(self.kinds))} atoms, not {req.kind} atoms"
-        if self.plants is not None and req.plant.name not in self.plants:
-            return f"{self.name} is for {_names(self.plants)}, not {req.plant.name}"
+        why = self.refuses_plant(req.plant)
+        if why is not None:
+            return why
         if self.serves is not None:
             return self.serves(req)
         return None
 
 
-def _Q(req: DesignRequest) -> NDArray:
-    n = req.plant.n_states
-    Q = req.params.get("Q")
-    Q = np.eye(n) if Q is None else np.asarray(Q, dtype=float)
-    if Q.shape != (n, n):
-        raise ParameterError(f"Q: expected a {n} x {n} matrix for {req.plant.name}, got shape {Q.shape}",
-                             code="wrong-shape", param="Q")
-    return Q
+def controller(
+    name: str,
+    *,
+    kinds: Iterable[str],
+    doc: str,
+    moves: str,
+    params: Mapping[str, ParamSpec] | None = None,
+    plants: PlantRule | Iterable[str] | None = None,
+    serves: Callable[[DesignRequest], str | None] | None = None,
+) -> Callable[[Callable[[DesignRequest], Design]], ControllerSpec]:
+    """Declare a controller from its builder: the decorated function becomes its :class:`ControllerSpec`.
 
+    ::
 
-def _R(req: DesignRequest) -> NDArray:
-    m = req.plant.n_inputs
-    R = req.params.get("R")
-    R = np.eye(m) if R is None else np.asarray(R, dtype=float)
-    if R.ndim == 0:
-        R = R * np.eye(m)
-    if R.shape != (m, m):
-        raise ParameterError(f"R: expected a number or a {m} x {m} matrix, got shape {R.shape}",
-                             code="wrong-shape", param="R")
-    return R
+        @controller("gentle", kinds={"hold"}, doc="...", moves="...",
+                    params={"gain": ParamSpec("number", 1.0, "the gain")})
+        def GENTLE(req: DesignRequest) -> Design:
+            ...
 
-
-def _linearization(req: DesignRequest) -> tuple[NDArray, NDArray, NDArray]:
-    u_eq = np.zeros(req.plant.n_inputs) if req.u_eq is None else req.u_eq
-    A, B = req.plant.linearize(req.target, u_eq)
-    return A, B, u_eq
-
-
-def _verify_sampled(req: DesignRequest, A: NDArray, B: NDArray, k: NDArray, sampled_design: bool) -> dict[str, Any]:
-    """The hold's law as the executor runs it, at ``req.rate_hz`` with ``req.delay_samples``
-    (:mod:`dmdl.control.sampled`); a :class:`ControlDesignError` ``unstable-sampled`` if it fails."""
-    rate, delay = float(req.rate_hz), int(req.delay_samples)
-    loop = sampled_loop(A, B, k, 1.0 / rate, delay)
-    info = {"rho": loop.rho, "rate_hz": rate, "delay": delay}
-    if loop.passes:
-        return info
-    late = f" with the command applied {plural(delay, 'sample')} late" if delay else ""
-    fix = min_rate(A, B, k, delay, lo=rate) if rate < MAX_RATE_HZ else None
-    hints = [f"it works from {fix:g} Hz" if fix is not None else
-             f"no rate up to {MAX_RATE_HZ:g} Hz makes it work (the continuous design decays too slowly)"]
-    if not sampled_design:
-        hints.append("or design the hold for the sampled loop with dlqr(Q = ..., R = ...)")
-    raise ControlDesignError(
-        f"the law run sample-and-hold at {rate:g} Hz{late} diverges from the point: the sampled loop's "
-        f"spectral radius is {loop.rho:.4g} (at most {loop.rho_max:.6g} passes, a decay of {SIGMA_MIN:g}/s); "
-        + ", ".join(hints), code="unstable-sampled")
-
-
-def _hold_design(req: DesignRequest, k: NDArray, lyap: NDArray | None, *, thesis: bool = False,
-                 A: NDArray | None = None, B: NDArray | None = None, sampled_design: bool = False) -> Design:
-    """The hold ``u = u_eq - k (x - x*) + v`` with its region ``L`` (Thm 4.1.2), once its law is
-    verified on the sampled loop the executor runs (every hold goes through here)."""
-    plant = req.plant
-    if A is None or B is None:
-        A, B, _ = _linearization(req)
-    sampled = _verify_sampled(req, A, B, k, sampled_design)
-    u_eq = np.zeros(plant.n_inputs) if req.u_eq is None else req.u_eq
-    linear: Region | None = None
-    if lyap is not None:
-        linear = region_of_attraction(
-            A, B, lyap, req.u_max, center=req.target, angles=plant.angle_mask, u_eq=u_eq,
-            gain=None if thesis else k,
-        )
-    region: Region | CertifiedRegion | None = linear
-    if linear is not None and not linear.empty:
-        # the region guards and invariants use: certified on the nonlinear, saturated, sampled
-        # loop (dmdl/control/certify.py); L of Thm 4.1.2 stays in info["region_linear"]
-        region = certified_region(plant, linear, k, req.target, u_eq, req.rate_hz)
-    poles = np.linalg.eigvals(A - B @ k)
-    point = req.target.copy()
-    angles = plant.angle_mask
-    return Design(
-        make=lambda: HoldController(k, point, u_eq=u_eq, angles=angles, region=region),
-        region=region,
-        info={"gain": k, "poles": poles, "A": A, "B": B, "sampled": sampled, "region_linear": linear},
-    )
-
-
-def _lyapunov_for(A: NDArray, B: NDArray, k: NDArray) -> NDArray:
-    """A Lyapunov matrix of ``A - Bk``: ``(A - Bk)'P + P(A - Bk) = -I``."""
-    from scipy.linalg import solve_continuous_lyapunov
-
-    Acl = A - B @ k
-    poles = np.linalg.eigvals(Acl)
-    if np.max(poles.real) >= 0:
-        worst = max(poles, key=lambda z: z.real)
-        raise ControlDesignError(
-            f"the gain does not stabilise the point: the linearisation's closed loop has a pole at "
-            f"{worst.real:.4g}{worst.imag:+.4g}j", code="not-stabilising")
-    P = solve_continuous_lyapunov(Acl.T, -np.eye(A.shape[0]))
-    return 0.5 * (P + P.T)
-
-
-def _build_lqr(req: DesignRequest) -> Design:
-    A, B, _ = _linearization(req)
-    k, S, _E = lqr(A, B, _Q(req), _R(req))
-    return _hold_design(req, k, S, A=A, B=B)
-
-
-def _build_dlqr(req: DesignRequest) -> Design:
-    # The discrete LQR of the zero-order-hold model at the script's rate (dmdl.control.sampled).
-    # With a delay the optimal law would also feed back the command in flight, which the hold's
-    # law u = u_eq - k dx + v cannot; the delay-free gain is used and _hold_design checks it on
-    # the delayed loop.
-    A, B, _ = _linearization(req)
-    k = dlqr(A, B, _Q(req), _R(req), 1.0 / float(req.rate_hz)).k
-    poles = np.linalg.eigvals(A - B @ k)
-    if np.max(poles.real) >= 0:
-        # the region L below is the continuous one, from a Lyapunov matrix of A - Bk
-        worst = max(poles, key=lambda z: z.real)
-        raise ControlDesignError(
-            f"the discrete LQR gain at {float(req.rate_hz):g} Hz stabilises the sampled loop but not the "
-            f"continuous one (a pole at {worst.real:.4g}{worst.imag:+.4g}j), so the region of attraction "
-            "cannot be computed: raise the rate", code="not-stabilising")
-    return _hold_design(req, k, _lyapunov_for(A, B, k), A=A, B=B, sampled_design=True)
-
-
-def _build_thesis(req: DesignRequest) -> Design:
-    A, B, _ = _linearization(req)
-    K = thesis_riccati(A, B, _Q(req))
-    k = np.atleast_2d(thesis_gain(B, K))
-    return _hold_design(req, k, K, thesis=True, A=A, B=B)
-
-
-def _given_gain(req: DesignRequest, k: Any) -> NDArray:
-    n, m = req.plant.n_states, req.plant.n_inputs
-    k = np.atleast_2d(np.asarray(k, dtype=float))
-    if k.shape != (m, n):
-        raise ParameterError(f"k: expected {m} x {n} gains (one per state), got shape {k.shape}",
-                             code="wrong-shape", param="k")
-    # the scripts write the thesis's sign convention of Chapter 6, u = -k x (see docs/control.md)
-    return k
-
-
-def _build_fla(req: DesignRequest) -> Design:
-    from dmdl.control.fla import fla_weighted
-
-    A, B, _ = _linearization(req)
-    n = req.plant.n_states
-    W = req.params.get("W")
-    if W is None:
-        eps = float(req.params.get("eps", 1e-3))
-        W = np.diag([eps, eps] + [1.0] * (n - 2))
-    W = np.asarray(W, dtype=float)
-    A_star = fla_weighted(A, B[:, 0], W)
-    k = req.params.get("k")
-    if k is None:
-        k, _S, _E = lqr(A_star, B, _Q(req), _R(req))
-    else:
-        k = _given_gain(req, k)
-    k = np.atleast_2d(k)
-    # The approximation designs the gain; the model's own linearisation decides whether the
-    # hold holds.  Re-derived from the printed A*, b and k of thesis Section 5.5 (eq. 5.47):
-    # the printed up-up k is stable on A* but not on A (3.14); see docs/control.md,
-    # "Feedback linear approximation (Section 5.3)".
-    if np.max(np.linalg.eigvals(A - B @ k).real) >= 0:
-        worst = max(np.linalg.eigvals(A - B @ k), key=lambda z: z.real)
-        raise ControlDesignError(
-            f"the gain designed on the feedback linear approximation A* does not stabilise the model's "
-            f"linearisation at the point (a closed-loop pole at {worst.real:.3g}{worst.imag:+.3g}j); "
-            "try eps = 1 (the unweighted projection of Cor. 5.3.1) or other weights", code="not-stabilising")
-    design = _hold_design(req, k, _lyapunov_for(A, B, k), A=A, B=B)
-    design.info["A_star"] = A_star
-    return design
-
-
-def _build_min_gain(req: DesignRequest) -> Design:
-    from dmdl.control.mingain import min_gain
-
-    A, B, _ = _linearization(req)
-    sigma = float(req.params["sigma"])
-    if not sigma < 0:
-        raise ParameterError(f"sigma: expected a decay rate < 0, got {sigma:g}", param="sigma")
-    k = np.atleast_2d(min_gain(A, B[:, 0], sigma))
-    return _hold_design(req, k, _lyapunov_for(A, B, k), A=A, B=B)
-
-
-def _build_affine(req: DesignRequest) -> Design:
-    """MDL's affine atom ``v = u + K (y - d)`` with ``y = x`` (Section 2.1).
-
-    As an atom (kind ``affine``) it is the open law, context-free.  As a hold it is the hold law
-    ``u_eq - k (x - x*)`` with ``k = -K``, ``d`` defaulting to the held point and ``u`` to its
-    feed-forward: it must keep the point (:func:`_affine_hold`)."""
-    from dmdl.control.base import LinearFeedback
-
-    n, m = req.plant.n_states, req.plant.n_inputs
-    hold = req.kind == "hold"
-    u_arg, d_arg = req.params.get("u"), req.params.get("d")
-    # the output map y = h(x) of Section 2.1: a selection of states (default: all of them);
-    # K and d are then of the output's size p, and the law is u + K (C x - d), C = I[y]
-    y = req.params.get("y")
-    idx = list(range(n)) if y is None else [int(i) for i in y]
-    p = len(idx)
-    C = np.eye(n)[idx]
-    u_default = (np.zeros(m) if req.u_eq is None else np.asarray(req.u_eq, dtype=float)) if hold else np.zeros(m)
-    u = (u_default if u_arg is None else np.asarray(u_arg, dtype=float)).reshape(-1)
-    if u.size == 1 and m > 1:
-        u = np.full(m, float(u[0]))
-    if u.shape != (m,):
-        raise ParameterError(f"u: expected {plural(m, 'input value')}, got {u.size}", code="wrong-shape", param="u")
-    K = req.params.get("K")
-    K = np.zeros((m, p)) if K is None else np.atleast_2d(np.asarray(K, dtype=float))
-    if K.shape != (m, p):
-        raise ParameterError(f"K: expected an {m} x {p} matrix (inputs x outputs), got shape {K.shape}",
-                             code="wrong-shape", param="K")
-    d_default = C @ np.asarray(req.target, dtype=float) if hold else np.zeros(p)
-    d_out = (d_default if d_arg is None else np.asarray(d_arg, dtype=float)).reshape(-1)
-    if d_out.shape != (p,):
-        raise ParameterError(f"d: expected {p} values (one per output), got {d_out.size}", code="wrong-shape",
-                             param="d")
-    # in state coordinates: K C, and a reference state equal to d on the outputs (and, for a
-    # hold, to the point elsewhere, where K C has no weight)
-    K = K @ C
-    d = np.asarray(req.target, dtype=float).copy() if hold else np.zeros(n)
-    d[idx] = d_out
-    if hold:
-        return _affine_hold(req, u, K, d, "u" if u_arg is not None or d_arg is None else "d")
-    # LinearFeedback computes u0 - K'(x - x0); MDL's sign is + K (y - d)
-    return Design(make=lambda: LinearFeedback(-K, d, u, wrap=None), info={"u": u, "K": K, "d": d})
-
-
-def _affine_hold(req: DesignRequest, u: NDArray, K: NDArray, d: NDArray, culprit: str) -> Design:
-    """``hold POINT with affine(u, K, d)``: the law ``u + K (x - d)`` as a hold of ``x*``.
-
-    At ``x*`` it must give the point's feed-forward ``u_eq`` (else ``x*`` is no equilibrium of
-    the closed loop, and the hold would drift to another point); then it is the hold law
-    ``u_eq - k (x - x*)`` with ``k = -K``, which must make ``A + B K`` Hurwitz, run sampled
-    (:func:`_hold_design`), and gets the region ``L`` of Thm 4.1.2 from a Lyapunov matrix of
-    ``A + B K``, like every hold.
+    The declaration is not registered: name it in an entry point of ``dmdl.controllers``, or
+    pass it to :func:`register` (which also works as a decorator above this one).
     """
-    plant = req.plant
-    A, B, u_eq = _linearization(req)
-    u_eq = np.asarray(u_eq, dtype=float).reshape(-1)
-    at_point = u + K @ plant.difference(req.target, d)
-    scale = max(1.0, float(np.max(np.abs(u_eq))), float(np.max(np.abs(u))))
-    if float(np.max(np.abs(at_point - u_eq))) > 1e-9 * scale:
-        fmt = "/".join(f"{v:.6g}" for v in at_point)
-        need = "/".join(f"{v:.6g}" for v in u_eq)
-        raise ParameterError(
-            f"{culprit}: the law u + K (x - d) gives u = {fmt} at the held point, but the point stays put only "
-            f"under its feed-forward u = {need}: it is not an equilibrium of the closed loop (leave u and d "
-            "out to hold the point)", code="bad-parameter", param=culprit)
-    k = -K
-    poles = np.linalg.eigvals(A - B @ k)
-    if np.max(poles.real) >= 0:
-        worst = max(poles, key=lambda z: z.real)
-        open_loop = "the open-loop point (K = 0)" if not np.any(K) else "the closed loop A + B K"
-        raise ControlDesignError(
-            f"affine does not stabilise the held point: {open_loop} has a pole at "
-            f"{worst.real:.4g}{worst.imag:+.4g}j on the linearisation; give a gain K that makes A + B K "
-            "stable, or use lqr", code="not-stabilising")
-    design = _hold_design(req, k, _lyapunov_for(A, B, k), A=A, B=B)
-    design.info.update({"u": u, "K": K, "d": d})
-    return design
+
+    def declare(build: Callable[[DesignRequest], Design]) -> ControllerSpec:
+        rule = plants if plants is None or isinstance(plants, PlantRule) else plants_named(
+            *([plants] if isinstance(plants, str) else plants))
+        return ControllerSpec(name, frozenset(kinds), dict(params or {}), build, doc, plants=rule, moves=moves,
+                              serves=serves)
+
+    return declare
 
 
-CONTROLLERS: dict[str, ControllerSpec] = {}
+# -- the registry -------------------------------------------------------------------------------
 
-
-def register(spec_: ControllerSpec) -> ControllerSpec:
-    CONTROLLERS[spec_.name] = spec_
-    return spec_
-
-
-register(ControllerSpec(
-    "lqr", frozenset({"hold"}),
-    {"Q": ParamSpec("matrix", None, "state weight (default identity)"),
-     "R": ParamSpec("matrix", None, "input weight (default 1)")},
-    _build_lqr, "standard LQR on the linearisation at the point, u = -K dx, K = R^-1 B'S (Chapter 6)"))
-register(ControllerSpec(
-    "dlqr", frozenset({"hold"}),
-    {"Q": ParamSpec("matrix", None, "state weight (default identity)"),
-     "R": ParamSpec("matrix", None, "input weight (default 1)")},
-    _build_dlqr, "discrete-time LQR on the zero-order-hold model at the script's rate, u_k = -K dx_k "
-    "(the sampled loop the executor runs)",
-    moves="holds any stationary point whose sampled linearisation it stabilises"))
-register(ControllerSpec(
-    "thesis_riccati", frozenset({"hold"}),
-    {"Q": ParamSpec("matrix", None, "state weight (default identity)")},
-    _build_thesis, "the thesis's Riccati (4.5), u = -b'K dx (4.4); region L of Thm 4.1.2"))
-register(ControllerSpec(
-    "fla", frozenset({"hold"}),
-    {"k": ParamSpec("vector", None, "gain of u = -k dx on the approximation (default: LQR on A*)"),
-     "W": ParamSpec("matrix", None, "weight of (5.47) (default diag(eps, eps, 1, ...))"),
-     "eps": ParamSpec("number", 1e-3, "the weight of theta1, theta1_dot in W (1: unweighted, Cor. 5.3.1)"),
-     "Q": ParamSpec("matrix", None, "LQR state weight when k is not given"),
-     "R": ParamSpec("matrix", None, "LQR input weight when k is not given")},
-    _build_fla, "feedback linear approximation A* = (I - bb'W/(b'Wb)) A (5.47), then linear feedback"))
-register(ControllerSpec(
-    "min_gain", frozenset({"hold"}),
-    {"sigma": ParamSpec("number", None, "required decay: every pole at or left of sigma (< 0)", required=True)},
-    _build_min_gain, "the sigma-exponentially stabilising gain of least norm (Thm 5.4.1)"))
-register(ControllerSpec(
-    "affine", frozenset({"affine", "hold"}),
-    {"u": ParamSpec("vector", None, "open-loop input (as a hold: the point's feed-forward)"),
-     "K": ParamSpec("matrix", None, "feedback gain on y - d (as a hold: A + B K must be stable)"),
-     "d": ParamSpec("vector", None, "reference output (as a hold: the point)"),
-     "y": ParamSpec("names", None, "output map y = (coord, ...): the states K and d act on (default: all)")},
-    _build_affine, "MDL's affine atom v = u + K (y - d), y = x (Section 2.1); as a hold, u + K (x - x*)"))
-
-
-def spec(name: str) -> ControllerSpec:
-    """The registered controller ``name``, with a did-you-mean error."""
-    try:
-        return CONTROLLERS[name]
-    except KeyError:
-        raise UnknownNameError("controller", name, CONTROLLERS) from None
-
-
-def design(name: str, req: DesignRequest) -> Design:
-    """Design controller ``name`` for ``req``; errors are :class:`~dmdl.errors.DmdlError`."""
-    s = spec(name)
-    if req.kind not in s.kinds:
-        raise ParameterError(f"controller {name} serves {', '.join(sorted(s.kinds))} atoms, not {req.kind}")
-    for pname, p in s.params.items():
-        if p.required and req.params.get(pname) is None:
-            raise ParameterError(f"controller {name} needs the parameter {pname} ({p.doc})")
-    params = {k: v for k, v in req.params.items()}
-    for pname, p in s.params.items():
-        params.setdefault(pname, p.default)
-    req.params = params
-    try:
-        return s.build(req)
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        if isinstance(exc, (ParameterError, ControlDesignError, UnknownNameError)):
-            raise
-        raise ControlDesignError(f"{name}: design failed: {exc}") from None
-
-
-# -- moves, turns and orbits (Sections 2.3, 4.2, 6.2-6.3) ----------------------------------
-
-
-def _scalar_bound(req: DesignRequest) -> float:
-    if req.plant.n_inputs != 1:
-        raise ParameterError(f"{req.plant.name} has {req.plant.n_inputs} inputs; this controller drives one")
-    return float(req.u_max[0])
-
-
-def _build_swingup(req: DesignRequest) -> Design:
-    from dmdl.control.swingup import SwingUpPulse
-
-    u_max = _scalar_bound(req)
-    h, delta = float(req.params["h"]), float(req.params["delta"])
-    height = u_max if req.params.get("u") is None else min(float(req.params["u"]), u_max)
-    SwingUpPulse(req.plant, height, h, delta)  # validate now: errors belong to the check
-    return Design(make=lambda: SwingUpPulse(req.plant, height, h, delta), info={"h": h, "delta": delta})
-
-
-def _build_energy(req: DesignRequest) -> Design:
-    from dmdl.control.swingup import EnergyControl
-
-    u_max = _scalar_bound(req)
-    k, delta = float(req.params["k"]), float(req.params["delta"])
-    EnergyControl(req.plant, k, u_max, delta=delta)
-    return Design(make=lambda: EnergyControl(req.plant, k, u_max, delta=delta), info={"k": k})
-
-
-def _pendulum_only(req: DesignRequest, what: str) -> None:
-    if req.plant.name != "pendulum":
-        raise ParameterError(
-            f"{what} pulse trains serve the damped pendulum (2.5), xddot + c xdot + sin x = u (`plant pendulum`), "
-            f"not {req.plant.name}", code="wrong-plant")
-
-
-def _train_peak(train: Controller, u_max: float, what: str, param: str, largest: Callable[[float], float]) -> None:
-    """Refuse a train whose pulses exceed the bound; ``largest(peak)`` is the greatest value of the
-    frequency ``param`` (which scales the pulses) whose train fits, for the hint."""
-    t = np.linspace(0.0, train.duration or 0.0, 4001)
-    peak = float(np.max(np.abs(train.u_of_t(t))))  # type: ignore[attr-defined]
-    if peak > u_max * (1 + 1e-9):
-        top = largest(peak)
-        hint = f"; {param} <= {top:.4g} keeps its pulses within the bound" if np.isfinite(top) and top > 0 else ""
-        raise ParameterError(f"the {what} train peaks at |u| = {peak:.4g}, above the bound {u_max:g}: "
-                             f"it would be saturated and would not turn the pendulum exactly{hint}",
-                             code="bound-exceeded", param=param)
-
-
-def _train_fits(make: Callable[[], Any], req: DesignRequest) -> dict[str, Any]:
-    """The design-time check of a turn: the train, run on the model from the atom's point as the
-    executor runs it (:func:`~dmdl.control.pulses.check_turn`), makes its whole turns to rest."""
-    from dmdl.control.pulses import check_turn
-
-    r = check_turn(make(), req.plant, req.target, req.rate_hz, _scalar_bound(req),
-                   delay_samples=req.delay_samples)
-    return {"x_end": r.x_end, "t_end": r.t_end, "t_settle": r.t_settle}
-
-
-def _build_dumbbell(req: DesignRequest) -> Design:
-    from dmdl.control.pulses import DumbbellTrain
-
-    _pendulum_only(req, "dumbbell")
-    kw = {k: float(v) for k, v in req.params.items() if v is not None and k in ("alpha3", "beta2", "eps")}
-    kw["damping"] = float(req.plant.params["damping"])
-    w = float(req.params["w"])
-    n = req.turns or 1
-
-    def make() -> DumbbellTrain:
-        return DumbbellTrain(w, n, **kw)
-
-    # the pulses scale with w (alpha1 = w v0 / 2 pi, alpha2 = w v_brake / 2 pi)
-    _train_peak(make(), _scalar_bound(req), "dumbbell", "w", lambda peak: w * _scalar_bound(req) / peak)
-    fit = _train_fits(make, req)
-    return Design(make=make, info={"w": w, "n": n, **fit})
-
-
-def _build_bean(req: DesignRequest) -> Design:
-    from dmdl.control.pulses import BeanTrain
-
-    _pendulum_only(req, "bean")
-    kw = {k: float(v) for k, v in req.params.items() if v is not None and k in ("alpha3", "beta", "eps")}
-    kw["damping"] = float(req.plant.params["damping"])
-    w1, w2 = float(req.params["w1"]), float(req.params["w2"])
-    n = req.turns or 1
-
-    def make() -> BeanTrain:
-        return BeanTrain(w1, w2, n, **kw)
-
-    def largest_w1(peak: float) -> float:
-        # the arcs scale with 1 / (1/w1 + 1/w2) (a net impulse v0 over pi (1/w1 + 1/w2))
-        inv = peak * (1.0 / w1 + 1.0 / w2) / _scalar_bound(req) - 1.0 / w2
-        return 1.0 / inv if inv > 0 else float("nan")
-
-    _train_peak(make(), _scalar_bound(req), "bean", "w1", largest_w1)
-    fit = _train_fits(make, req)
-    return Design(make=make, info={"w1": w1, "w2": w2, "n": n, **fit})
-
-
-def _circling_kwargs(req: DesignRequest) -> dict[str, Any]:
-    kw: dict[str, Any] = {}
-    orbit = req.params.get("orbit")
-    # the orbit's declaration carries the parameters that define it: merge them first
-    if orbit is not None:
-        for a in getattr(orbit.controller, "kwargs", ()):
-            from dmdl.parser.expr import evaluate
-
-            v = evaluate(a.value).data
-            kw[a.name.id] = v
-    for key in ("gamma", "k", "energy_ref", "energy_band"):
-        if req.params.get(key) is not None:
-            kw[key] = req.params[key]
-    return kw
-
-
-def _build_circling(req: DesignRequest) -> Design:
-    from dmdl.control.circling import CirclingController, TransitionController
-
-    if req.plant.name != "rotary_double_pendulum":
-        raise ParameterError(f"the circling law (Section 6.2) is for rotary_double_pendulum, not {req.plant.name}")
-    kw = _circling_kwargs(req)
-    params = dict(req.plant.params)
-    circ_kw: dict[str, Any] = {k: (np.asarray(v, float) if k == "k" else float(v)) for k, v in kw.items()
-               if k in ("gamma", "k", "energy_ref", "energy_band")}
-    if "k" in circ_kw:
-        circ_kw["k"] = np.asarray(circ_kw["k"], float)[:4]
-
-    def circling() -> CirclingController:
-        return CirclingController(params=params, **circ_kw)
-
-    circling()
-    if req.kind == "circle":
-        return Design(make=circling, info=kw)
-    k6 = req.params.get("k6")
-    tol = float(req.params.get("upright_tol") or 0.3)
-
-    def transition() -> TransitionController:
-        return TransitionController(None if k6 is None else np.asarray(k6, float), circling(), upright_tol=tol)
-
-    transition()
-    return Design(make=transition, info=kw)
-
-
-register(ControllerSpec(
-    "swingup", frozenset({"move"}),
-    {"h": ParamSpec("time", 0.1, "pulse half-width (Lemma 4.2.1)"),
-     "delta": ParamSpec("number", 0.02, "energy band 1 - delta <= E <= 1 + delta (Thm 4.2.1)"),
-     "u": ParamSpec("number", None, "pulse height (default: the input bound)")},
-    _build_swingup, "bounded pulse swing-up: pump at bottom passes, coast, brake (Lemma 4.2.1, Thm 4.2.1)"))
-register(ControllerSpec(
-    "energy", frozenset({"move"}),
-    {"k": ParamSpec("number", 10.0, "energy gain"),
-     "delta": ParamSpec("number", 0.02, "coast when abs(E - 1) < delta")},
-    _build_energy, "Astrom-Furuta energy control u = sat(k (E - 1) theta2dot cos theta2)"))
-register(ControllerSpec(
-    "dumbbell", frozenset({"turn"}),
-    {"w": ParamSpec("number", 20.0, "pulse frequency w (Thm 2.3.1: large); the pulses peak at w v0 / pi, "
-                    "v0 = 2 pi c (2 pi at damping 1): lower w to fit the bound"),
-     "alpha3": ParamSpec("number", None, "rest scale alpha3 (small)"),
-     "beta2": ParamSpec("number", None, "final rest slope beta2: the final rest lasts alpha3 / beta2 "
-                        "(default 12.5 / sigma(c) s, 25 s at damping 1)"),
-     "eps": ParamSpec("number", None, "strip width eps of Def. 2.3.1")},
-    _build_dumbbell, "dumbbell pulse train of Def. 2.3.1 with the parameters of Thm 2.3.1, redone for the "
-    "plant's damping c >= 0.05; checked by simulation from the atom's point"))
-register(ControllerSpec(
-    "bean", frozenset({"turn"}),
-    {"w1": ParamSpec("number", 10.0, "slow arc frequency w1; lower it to fit the bound"),
-     "w2": ParamSpec("number", 100.0, "fast arc frequency w2 >> w1"),
-     "alpha3": ParamSpec("number", None, "rest scale alpha3"),
-     "beta": ParamSpec("number", None, "rest slope beta: the rest lasts 2 alpha3 / beta "
-                       "(default 12.5 / sigma(c) s, 25 s at damping 1)"),
-     "eps": ParamSpec("number", None, "strip width eps")},
-    _build_bean, "bean pulse train of Def. 2.3.2 (Thm 2.3.2), net impulse v0 of the damping c >= 0.05; "
-    "checked by simulation from the atom's point"))
-register(ControllerSpec(
-    "circling", frozenset({"circle", "move"}),
-    {"gamma": ParamSpec("number", None, "the top link's pump gamma (Section 6.2)"),
-     "k": ParamSpec("vector", None, "gains k1..k4 of the circling law"),
-     "k6": ParamSpec("vector", None, "transition gains k1..k6 (Section 6.3)"),
-     "energy_ref": ParamSpec("number", None, "top-link energy the orbit is regulated to (J)"),
-     "energy_band": ParamSpec("number", None, "energy band of the regulation (J)"),
-     "upright_tol": ParamSpec("angle", None, "transition: switch to circling within this of upright")},
-    _build_circling, "circling orbit of the top link (Section 6.2); as a move, the transition of Section 6.3"))
-
-
-# -- what each controller serves: plants and moves (checked before any design) -------------
-
-
-def _names(plants: frozenset[str]) -> str:
-    return " and ".join(f"plant {p}" for p in sorted(plants))
-
-
-def _at(req: DesignRequest, x: NDArray, name: str) -> bool:
-    """Whether state ``x`` is the plant's equilibrium ``name`` (angles wrapped, 1e-6)."""
-    eq = req.plant.equilibria.get(name)
-    return eq is not None and bool(np.max(np.abs(req.plant.difference(x, eq))) <= 1e-6)
-
-
-def _pumps_up(req: DesignRequest) -> str | None:
-    """The swing-up laws pump the link's energy (4.35) from below to E = 1, the upright at
-    rest: a move must start below the upright and end at it."""
-    if req.kind != "move":
-        return None
-    from dmdl.control.swingup import link_energy
-
-    energy = link_energy(req.plant)
-    e_src, e_tgt = float(energy(req.source)), float(energy(req.target))
-    if not abs(e_tgt - 1.0) <= 1e-6 or not _at(req, req.target, "up"):
-        return (f"it pumps the link up to the upright (energy E = 1): its move must end at up, "
-                f"not at a point of energy E = {e_tgt:.3g}")
-    if not e_src < 1.0 - 1e-6:
-        return "it pumps energy into a link below the upright: its move cannot start at the upright"
-    return None
-
-
-def _circling_serves(req: DesignRequest) -> str | None:
-    """The transition of Section 6.3 starts from the up-down hold and ends on a circling orbit."""
-    if req.kind == "move":
-        if not _at(req, req.source, "up_down"):
-            return ("as a move it is the transition of Section 6.3, which starts from up_down (first link "
-                    "up, top link hanging): its move must begin at up_down")
-        if req.params.get("orbit") is None:
-            return "as a move it ends on a circling orbit: its target must be an `orbit ... = circling(...)`"
-    return None
-
-
-_SERVES: dict[str, tuple[frozenset[str] | None, str, Callable[[DesignRequest], str | None] | None]] = {
-    "lqr": (None, "holds any stationary point whose linearisation it stabilises", None),
-    "thesis_riccati": (None, "holds any stationary point whose linearisation it stabilises", None),
-    "fla": (None, "holds a point of a plant with two or more states (the approximation of Section 5.3)", None),
-    "min_gain": (None, "holds any stationary point whose linearisation it stabilises", None),
-    "affine": (None, "any affine law; as a hold, the points its gain stabilises", None),
-    "swingup": (frozenset({"rotary_pendulum", "cart_pendulum"}),
-                "move from a point below the upright (down) to up", _pumps_up),
-    "energy": (frozenset({"rotary_pendulum", "cart_pendulum"}),
-               "move from a point below the upright (down) to up", _pumps_up),
-    "dumbbell": (frozenset({"pendulum"}), "turn n times at a stable equilibrium (down) and come to rest", None),
-    "bean": (frozenset({"pendulum"}), "turn n times at a stable equilibrium (down) and come to rest", None),
-    "circling": (frozenset({"rotary_double_pendulum"}),
-                 "circle an orbit `circling(...) around up_down`; move up_down -> that orbit", _circling_serves),
+# The built-in controllers, in the order `dmdl controllers` and docs/language.md list them:
+# name -> "module:attribute" of its declaration, imported when the controller is first needed.
+_BUILTINS: dict[str, str] = {
+    "lqr": "dmdl.control.lqr:LQR",
+    "dlqr": "dmdl.control.sampled:DLQR",
+    "thesis_riccati": "dmdl.control.lqr:THESIS_RICCATI",
+    "fla": "dmdl.control.fla:FLA",
+    "min_gain": "dmdl.control.mingain:MIN_GAIN",
+    "affine": "dmdl.control.affine:AFFINE",
+    "swingup": "dmdl.control.swingup:SWINGUP",
+    "energy": "dmdl.control.swingup:ENERGY",
+    "dumbbell": "dmdl.control.pulses:DUMBBELL",
+    "bean": "dmdl.control.pulses:BEAN",
+    "circling": "dmdl.control.circling:CIRCLING",
 }
 
 
-def _attach_serves() -> None:
-    from dataclasses import replace
+@dataclass
+class _Entry:
+    """One name of the registry: where its declaration comes from, and once loaded, the declaration."""
 
-    for name, (plants, moves, check) in _SERVES.items():
-        if name in CONTROLLERS:
-            CONTROLLERS[name] = replace(CONTROLLERS[name], plants=plants, moves=moves, serves=check)
+    name: str
+    origin: str  # BUILTIN, "dist version" for an entry point, or the module that registered it
+    where: str  # "module:attribute"
+    entry_point: Any = None  # an importlib.metadata.EntryPoint, loaded on first use
+    spec: ControllerSpec | None = None
+    error: ControllerEntryPointError | None = None
+    loading: bool = False
 
 
-_attach_serves()
+_entries: dict[str, _Entry] = {name: _Entry(name, BUILTIN, where) for name, where in _BUILTINS.items()}
+_discovered = False
+_ignored: list[str] = []  # entry points not taken (a built-in's name, a name taken twice)
+
+
+def _import(where: str) -> Any:
+    import importlib
+
+    module, _, attr = where.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def _describe(entry: _Entry) -> str:
+    if entry.origin == BUILTIN:
+        return "a built-in controller of dmdl"
+    if entry.entry_point is not None:
+        return f"the controller of {entry.origin} ({entry.where})"
+    return f"the controller registered by {entry.origin}"
+
+
+def _discover() -> None:
+    """Read the entry points of ``dmdl.controllers`` (once, until :func:`rescan`)."""
+    global _discovered
+    if _discovered:
+        return
+    _discovered = True
+    from importlib.metadata import entry_points
+
+    try:
+        found = list(entry_points(group=ENTRY_POINT_GROUP))
+    except Exception as exc:  # noqa: BLE001 - broken metadata of some installed package
+        _ignored.append(f"the entry points of group {ENTRY_POINT_GROUP} cannot be read: {type(exc).__name__}: {exc}")
+        return
+
+    def dist_of(ep: Any) -> tuple[str, str]:
+        dist = getattr(ep, "dist", None)
+        return (getattr(dist, "name", None) or "an unnamed distribution", getattr(dist, "version", None) or "?")
+
+    for ep in sorted(found, key=lambda e: (dist_of(e)[0].lower(), e.name)):
+        dist, version = dist_of(ep)
+        what = f"{dist}'s controller {ep.name!r} ({ep.value}, group {ENTRY_POINT_GROUP})"
+        existing = _entries.get(ep.name)
+        if existing is not None:
+            if existing.entry_point is not None and existing.where == ep.value and \
+                    existing.origin.split(" ")[0] == dist:
+                continue  # the same distribution seen twice on sys.path
+            _ignored.append(f"{what} is refused: {ep.name} is already {_describe(existing)}; "
+                            "rename the entry point")
+        elif not _NAME.match(ep.name):
+            _ignored.append(f"{what} is refused: a script cannot name it (ASCII letters, digits and _)")
+        else:
+            _entries[ep.name] = _Entry(ep.name, f"{dist} {version}", ep.value, entry_point=ep)
+
+
+def _reserved(name: str) -> str | None:
+    from dmdl.parser.loader import KEYWORDS
+
+    return f"{name} is a reserved word of the language" if name in KEYWORDS else None
+
+
+def _as_spec(obj: Any) -> ControllerSpec:
+    """A declaration from what an entry point or :func:`register` names: a :class:`ControllerSpec`
+    or a function of no arguments that returns one."""
+    if isinstance(obj, ControllerSpec):
+        return obj
+    if callable(obj):
+        made = obj()
+        if isinstance(made, ControllerSpec):
+            return made
+        raise TypeError(f"{getattr(obj, '__qualname__', obj)!r}() returned {type(made).__name__}, not a ControllerSpec")
+    raise TypeError(f"{obj!r} is neither a ControllerSpec nor a function returning one")
+
+
+def _resolve(entry: _Entry) -> None:
+    """Load an entry's declaration (once); a plugin's failure becomes its ``error``."""
+    if entry.spec is not None or entry.error is not None or entry.loading:
+        return
+    if entry.origin == BUILTIN:
+        entry.spec = _import(entry.where)  # dmdl's own: a failure here is a bug, not the user's
+        return
+    where = f"the entry point {entry.name} = {entry.where!r} of {entry.origin} (group {ENTRY_POINT_GROUP})"
+    entry.loading = True
+    try:
+        try:
+            obj = entry.entry_point.load()
+        except Exception as exc:  # noqa: BLE001 - any failure of third-party code is reported as its fault
+            raise ControllerEntryPointError(f"{where} does not load: {type(exc).__name__}: {exc} "
+                                            f"(reinstall {entry.origin.split(' ')[0]}, or check its module)") from None
+        try:
+            s = _as_spec(obj)
+        except Exception as exc:  # noqa: BLE001
+            raise ControllerEntryPointError(f"{where} is not a controller declaration: {type(exc).__name__}: "
+                                            f"{exc}") from None
+        if s.name != entry.name:
+            raise ControllerEntryPointError(f"{where} declares the controller {s.name!r}: the entry point's name "
+                                            f"and the declaration's must agree (rename one)")
+        why = _reserved(s.name)
+        if why is not None:
+            raise ControllerEntryPointError(f"{where} is refused: {why}")
+        entry.spec = s
+    except ControllerEntryPointError as exc:
+        entry.spec, entry.error = None, exc
+    finally:
+        entry.loading = False
+
+
+def _ordered() -> list[_Entry]:
+    """Every entry: the built-ins in their order, then the others by name."""
+    _discover()
+    builtin = [e for e in _entries.values() if e.origin == BUILTIN]
+    return builtin + sorted((e for e in _entries.values() if e.origin != BUILTIN), key=lambda e: e.name)
+
+
+def names() -> list[str]:
+    """Every controller name: the built-ins, then those of the entry points and :func:`register`
+    (an entry point that does not load is still named here; :func:`spec` says why it fails)."""
+    return [e.name for e in _ordered()]
+
+
+def spec(name: str) -> ControllerSpec:
+    """The declaration of controller ``name``.
+
+    Raises
+    ------
+    UnknownNameError
+        for a name no controller has (with did-you-mean and the valid names).
+    ControllerEntryPointError
+        when ``name`` is an entry point of ``dmdl.controllers`` that does not load or does not
+        declare a valid controller of that name (naming the distribution and the entry point).
+    """
+    entry = _entries.get(name) if isinstance(name, str) else None
+    if entry is None:
+        _discover()
+        entry = _entries.get(name) if isinstance(name, str) else None
+    if entry is None:
+        raise UnknownNameError("controller", str(name), CONTROLLERS)
+    _resolve(entry)
+    if entry.error is not None:
+        raise entry.error.with_traceback(None)
+    if entry.spec is None:  # looked up while its own module is being imported
+        raise ControllerEntryPointError(f"controller {name} is used while its module is still being imported")
+    return entry.spec
+
+
+def origin(name: str) -> str:
+    """Where controller ``name`` comes from: ``"built-in"``, ``"dist version"`` for an entry point,
+    or the module that registered it (an :class:`UnknownNameError` for an unknown name)."""
+    entry = _entries.get(name)
+    if entry is None:
+        _discover()
+        entry = _entries.get(name)
+    if entry is None:
+        raise UnknownNameError("controller", str(name), CONTROLLERS)
+    return entry.origin
+
+
+def ignored() -> list[str]:
+    """Why entry points of ``dmdl.controllers`` were not taken (a built-in's name, a name taken twice)."""
+    _discover()
+    return list(_ignored)
+
+
+def rescan() -> None:
+    """Forget the entry points read so far, to read them again on next need (after installing a
+    package into the running process).  Controllers given to :func:`register` stay."""
+    global _discovered
+    for name in [n for n, e in _entries.items() if e.entry_point is not None]:
+        del _entries[name]
+    _ignored.clear()
+    _discovered = False
+
+
+def register(declaration: ControllerSpec | Callable[[], ControllerSpec], *,
+             origin: str | None = None) -> ControllerSpec:
+    """Add a controller defined in Python (a :class:`ControllerSpec`, or a function of no arguments
+    that returns one); returns the declaration, so it also works as a decorator above
+    :func:`controller`.
+
+    A name that is already taken (a built-in, an entry point's, an earlier registration) is
+    refused with a :class:`~dmdl.errors.ParameterError` (``controller-collision``); registering
+    the same declaration again does nothing.  ``origin`` is what ``dmdl controllers`` shows
+    (default: the module of the builder).
+    """
+    try:
+        s = _as_spec(declaration)
+    except TypeError as exc:
+        raise ParameterError(f"register: {exc}", code="bad-controller") from None
+    why = _reserved(s.name)
+    if why is not None:
+        raise ParameterError(f"controller {s.name!r} cannot be registered: {why}", code="bad-controller")
+    _discover()
+    existing = _entries.get(s.name)
+    if existing is not None:
+        if existing.loading and existing.spec is None:
+            existing.spec = s  # an entry point's module registering its own declaration as it loads
+            return s
+        if existing.spec is s:
+            return s
+        raise ParameterError(f"controller {s.name!r} cannot be registered: {s.name} is already "
+                             f"{_describe(existing)}; choose another name", code="controller-collision")
+    where = f"{getattr(s.build, '__module__', '?')}:{getattr(s.build, '__qualname__', '?')}"
+    _entries[s.name] = _Entry(s.name, origin or getattr(s.build, "__module__", None) or "python", where, spec=s)
+    return s
+
+
+def unregister(name: str) -> None:
+    """Remove a controller given to :func:`register` (built-ins and entry points stay)."""
+    entry = _entries.get(name)
+    if entry is None or entry.origin == BUILTIN or entry.entry_point is not None:
+        what = "unknown" if entry is None else _describe(entry)
+        raise ParameterError(f"unregister: {name!r} is {what}, not a controller given to register()",
+                             code="bad-controller")
+    del _entries[name]
+
+
+class _Registry(Mapping[str, ControllerSpec]):
+    """The controllers that can be used, by name, in listing order (built-ins first).
+
+    Iterating loads every entry point; one that does not load is left out (``spec(name)`` says
+    why, and so does the checker for a script that names it).  ``name in CONTROLLERS`` and
+    ``CONTROLLERS[name]`` of a built-in import nothing but its own module.
+    """
+
+    def __getitem__(self, name: str) -> ControllerSpec:
+        if not isinstance(name, str):
+            raise KeyError(name)
+        if name not in _entries:
+            _discover()
+        entry = _entries.get(name)
+        if entry is None:
+            raise KeyError(name)
+        _resolve(entry)
+        if entry.spec is None:
+            raise KeyError(name)
+        return entry.spec
+
+    def __contains__(self, name: object) -> bool:
+        try:
+            self[name]  # type: ignore[index]
+        except KeyError:
+            return False
+        return True
+
+    def __iter__(self) -> Iterator[str]:
+        for entry in _ordered():
+            _resolve(entry)
+            if entry.spec is not None:
+                yield entry.name
+
+    def __len__(self) -> int:
+        return sum(1 for _ in self)
+
+    def __repr__(self) -> str:
+        return f"<dmdl controllers: {', '.join(self)}>"
+
+
+#: every usable controller by name (a read-only view of the registry)
+CONTROLLERS: Mapping[str, ControllerSpec] = _Registry()
+
+
+# -- design -------------------------------------------------------------------------------------
+
+
+def design(name: str, req: DesignRequest) -> Design:
+    """Design controller ``name`` for ``req``; errors are :class:`~dmdl.errors.DmdlError`.
+
+    The request is refused before the builder runs when the controller does not serve its atom
+    kind or its plant (``wrong-plant``), when a required parameter is missing, or when a given
+    value fails its parameter's ``check`` (``bad-parameter``); the declared defaults fill the
+    parameters the script leaves out.
+    """
+    s = spec(name)
+    if req.kind not in s.kinds:
+        raise ParameterError(f"controller {name} serves {', '.join(sorted(s.kinds))} atoms, not {req.kind}")
+    why = s.refuses_plant(req.plant)
+    if why is not None:
+        raise ParameterError(why, code="wrong-plant")
+    for pname, p in s.params.items():
+        if p.required and req.params.get(pname) is None:
+            raise ParameterError(f"controller {name} needs the parameter {pname} ({p.doc})")
+    params = dict(req.params)
+    for pname, p in s.params.items():
+        params.setdefault(pname, p.default)
+        value = params[pname]
+        if p.check is not None and value is not None:
+            bad = p.check(value)
+            if bad is not None:
+                raise ParameterError(f"{pname}: {bad}", code="bad-parameter", param=pname)
+    req.params = params
+    builtin = origin(s.name) == BUILTIN
+    try:
+        made = s.build(req)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        if isinstance(exc, DmdlError):
+            raise
+        raise ControlDesignError(f"{name}: design failed: {exc}") from None
+    except Exception as exc:
+        if builtin or isinstance(exc, DmdlError):
+            raise
+        # a user's builder: its failure is reported as the design's, naming where it comes from
+        raise ControlDesignError(f"{name} ({origin(name)}): design failed: {type(exc).__name__}: {exc}") from None
+    if not isinstance(made, Design):
+        raise ControlDesignError(f"{name} ({origin(name)}): its builder returned {type(made).__name__}, not a Design")
+    return made
 
 
 def serving(req: DesignRequest) -> list[str]:
     """The controllers that can serve ``req`` (for hints that never send a user in a circle)."""
     return [c.name for c in CONTROLLERS.values() if c.refuses(req) is None]
+
+
+def at_point(plant: Plant, x: NDArray, name: str) -> bool:
+    """Whether state ``x`` is the plant's equilibrium ``name`` (angles wrapped, to 1e-6): for the
+    ``serves`` predicates that say where a move may start or end."""
+    eq = plant.equilibria.get(name)
+    return eq is not None and bool(np.max(np.abs(plant.difference(x, eq))) <= 1e-6)

@@ -18,14 +18,15 @@ uncontrollable when ``[A - lambda I, B]`` loses rank.
 
 from __future__ import annotations
 
-__all__ = ["lqr", "thesis_riccati", "thesis_gain", "controllable", "stabilizable"]
+__all__ = ["lqr", "thesis_riccati", "thesis_gain", "controllable", "stabilizable", "state_weight", "input_weight",
+           "LQR", "THESIS_RICCATI"]
 
 from typing import Any, cast
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
+from dmdl.control.library import ControllerSpec, Design, DesignRequest, ParamSpec
 from dmdl.errors import ControlDesignError, ParameterError, ShapeError
 
 FloatArray = NDArray[np.float64]
@@ -182,6 +183,8 @@ def _check_design(A: FloatArray, B: FloatArray, Q: FloatArray, tol: float) -> No
 
 
 def _solve_are(A: FloatArray, B: FloatArray, Q: FloatArray, R: FloatArray) -> FloatArray:
+    import scipy.linalg  # here, not at the top: dmdl's start-up does without scipy
+
     try:
         S = scipy.linalg.solve_continuous_are(A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
@@ -288,3 +291,64 @@ def thesis_gain(b: ArrayLike, K: ArrayLike) -> FloatArray:
     if b_arr.ndim == 2 and b_arr.shape[0] == n:
         return b_arr.T @ K
     raise ShapeError(f"b: expected shape ({n},) or ({n}, m) to match K, got shape {b_arr.shape}")
+
+
+# ---------------------------------------------------------------------------------------------
+# the controllers lqr and thesis_riccati of a script (declared for dmdl.control.library)
+
+
+def state_weight(req: DesignRequest) -> FloatArray:
+    """The request's ``Q`` (default: the identity), checked ``n x n``."""
+    n = req.plant.n_states
+    Q = req.params.get("Q")
+    Q = np.eye(n) if Q is None else np.asarray(Q, dtype=float)
+    if Q.shape != (n, n):
+        raise ParameterError(f"Q: expected a {n} x {n} matrix for {req.plant.name}, got shape {Q.shape}",
+                             code="wrong-shape", param="Q")
+    return cast(FloatArray, Q)
+
+
+def input_weight(req: DesignRequest) -> FloatArray:
+    """The request's ``R`` (default: the identity; a number is that times the identity), ``m x m``."""
+    m = req.plant.n_inputs
+    R = req.params.get("R")
+    R = np.eye(m) if R is None else np.asarray(R, dtype=float)
+    if R.ndim == 0:
+        R = R * np.eye(m)
+    if R.shape != (m, m):
+        raise ParameterError(f"R: expected a number or a {m} x {m} matrix, got shape {R.shape}",
+                             code="wrong-shape", param="R")
+    return cast(FloatArray, R)
+
+
+def _build_lqr(req: DesignRequest) -> Design:
+    from dmdl.control.hold import hold_design
+
+    A, B, _ = req.linearization()
+    k, S, _E = lqr(A, B, state_weight(req), input_weight(req))
+    return hold_design(req, k, S, A=A, B=B)
+
+
+def _build_thesis(req: DesignRequest) -> Design:
+    from dmdl.control.hold import hold_design
+
+    A, B, _ = req.linearization()
+    K = thesis_riccati(A, B, state_weight(req))
+    k = np.atleast_2d(thesis_gain(B, K))
+    return hold_design(req, k, K, thesis=True, A=A, B=B)
+
+
+_HOLDS_ANY = "holds any stationary point whose linearisation it stabilises"
+
+LQR = ControllerSpec(
+    "lqr", frozenset({"hold"}),
+    {"Q": ParamSpec("matrix", None, "state weight (default identity)"),
+     "R": ParamSpec("matrix", None, "input weight (default 1)")},
+    _build_lqr, "standard LQR on the linearisation at the point, u = -K dx, K = R^-1 B'S (Chapter 6)",
+    moves=_HOLDS_ANY)
+
+THESIS_RICCATI = ControllerSpec(
+    "thesis_riccati", frozenset({"hold"}),
+    {"Q": ParamSpec("matrix", None, "state weight (default identity)")},
+    _build_thesis, "the thesis's Riccati (4.5), u = -b'K dx (4.4); region L of Thm 4.1.2",
+    moves=_HOLDS_ANY)

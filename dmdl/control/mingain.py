@@ -25,7 +25,7 @@ not merely until some stable gain is found.
 
 from __future__ import annotations
 
-__all__ = ["MinGainResult", "min_gain", "min_gain_result", "factor_polynomial", "shift_matrix"]
+__all__ = ["MinGainResult", "min_gain", "min_gain_result", "factor_polynomial", "shift_matrix", "MIN_GAIN"]
 
 from dataclasses import dataclass
 from math import comb
@@ -34,6 +34,7 @@ from typing import Any, cast
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from dmdl.control.library import ControllerSpec, Design, DesignRequest, ParamSpec
 from dmdl.errors import ControlDesignError, ParameterError, ShapeError
 
 FloatArray = NDArray[np.float64]
@@ -304,3 +305,24 @@ def min_gain(A: ArrayLike, b: ArrayLike, sigma: float, *, starts: int = 8, seed:
     See :func:`min_gain_result` for the parameters and the diagnostics.
     """
     return min_gain_result(A, b, sigma, starts=starts, seed=seed, **kw).k  # type: ignore[arg-type]
+
+
+# -- the controller min_gain of a script (declared for dmdl.control.library) ---------------------
+
+
+def _build_min_gain(req: DesignRequest) -> Design:
+    from dmdl.control.hold import hold_design, lyapunov_for
+
+    A, B, _ = req.linearization()
+    sigma = float(req.params["sigma"])
+    if not sigma < 0:
+        raise ParameterError(f"sigma: expected a decay rate < 0, got {sigma:g}", param="sigma")
+    k = np.atleast_2d(min_gain(A, B[:, 0], sigma))
+    return hold_design(req, k, lyapunov_for(A, B, k), A=A, B=B)
+
+
+MIN_GAIN = ControllerSpec(
+    "min_gain", frozenset({"hold"}),
+    {"sigma": ParamSpec("number", None, "required decay: every pole at or left of sigma (< 0)", required=True)},
+    _build_min_gain, "the sigma-exponentially stabilising gain of least norm (Thm 5.4.1)",
+    moves="holds any stationary point whose linearisation it stabilises")

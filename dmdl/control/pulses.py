@@ -67,18 +67,20 @@ from __future__ import annotations
 __all__ = [
     "DumbbellTrain", "BeanTrain", "winding_count", "pulse_count", "DUMBBELL_T2_REST",
     "KickDesign", "kick_design", "settle_time", "TurnCheck", "check_turn", "MIN_DAMPING",
-    "END_TOL_X", "END_TOL_V",
+    "END_TOL_X", "END_TOL_V", "DAMPED_PENDULUM", "DUMBBELL", "BEAN",
 ]
 
 import functools
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dmdl.control.base import Controller
+from dmdl.control.library import ControllerSpec, Design, DesignRequest, ParamSpec, PlantRule
 from dmdl.errors import ControlDesignError, ParameterError, ShapeError
 from dmdl.errors import positive as _positive
 
@@ -637,3 +639,111 @@ def check_turn(train: _PulseTrain, plant: Plant, x0: ArrayLike, rate_hz: float, 
         f"after {k_end / rate:.3g} s leaving the link at x = {x_end[0]:.4g} rad, x_dot = {x_end[1]:.3g} rad/s "
         f"({turns:+.2f} turns), not at rest at x = {target:.4g} rad ({train.n:+d} turns)",
         code="cannot-turn")
+
+
+# -- the controllers dumbbell and bean of a script (declared for dmdl.control.library) ----------
+
+
+def _is_damped_pendulum(plant: Plant) -> bool:
+    return plant.pendulum_damping() is not None and plant.n_states == 2 and plant.n_inputs == 1
+
+
+#: the plants the pulse trains serve: the damped pendulum (2.5), asked of the plant
+DAMPED_PENDULUM = PlantRule(
+    "the damped pendulum (2.5), xddot + c xdot + sin x = u (`Plant.pendulum_damping()`)",
+    _is_damped_pendulum,
+    reason=lambda controller, plant: (
+        f"{controller} pulse trains serve the damped pendulum (2.5), xddot + c xdot + sin x = u (`plant pendulum`), "
+        f"not {plant.name}"),
+)
+
+
+def _damping_of(req: DesignRequest) -> float:
+    c = req.plant.pendulum_damping()
+    if c is None:  # the rule refused it before the design; kept for a direct call of a builder
+        raise ParameterError(f"the pulse trains serve the damped pendulum (2.5), xddot + c xdot + sin x = u "
+                             f"(`plant pendulum`), not {req.plant.name}", code="wrong-plant")
+    return float(c)
+
+
+def _train_peak(train: _PulseTrain, u_max: float, what: str, param: str,
+                largest: Callable[[float], float]) -> None:
+    """Refuse a train whose pulses exceed the bound; ``largest(peak)`` is the greatest value of the
+    frequency ``param`` (which scales the pulses) whose train fits, for the hint."""
+    t = np.linspace(0.0, train.duration or 0.0, 4001)
+    peak = float(np.max(np.abs(train.u_of_t(t))))
+    if peak > u_max * (1 + 1e-9):
+        top = largest(peak)
+        hint = f"; {param} <= {top:.4g} keeps its pulses within the bound" if np.isfinite(top) and top > 0 else ""
+        raise ParameterError(f"the {what} train peaks at |u| = {peak:.4g}, above the bound {u_max:g}: "
+                             f"it would be saturated and would not turn the pendulum exactly{hint}",
+                             code="bound-exceeded", param=param)
+
+
+def _train_fits(make: Callable[[], _PulseTrain], req: DesignRequest) -> dict[str, Any]:
+    """The design-time check of a turn: the train, run on the model from the atom's point as the
+    executor runs it (:func:`check_turn`), makes its whole turns to rest."""
+    r = check_turn(make(), req.plant, req.target, req.rate_hz, req.scalar_bound(),
+                   delay_samples=req.delay_samples)
+    return {"x_end": r.x_end, "t_end": r.t_end, "t_settle": r.t_settle}
+
+
+def _build_dumbbell(req: DesignRequest) -> Design:
+    kw = {k: float(v) for k, v in req.params.items() if v is not None and k in ("alpha3", "beta2", "eps")}
+    kw["damping"] = _damping_of(req)
+    w = float(req.params["w"])
+    n = req.turns or 1
+
+    def make() -> DumbbellTrain:
+        return DumbbellTrain(w, n, **kw)
+
+    # the pulses scale with w (alpha1 = w v0 / 2 pi, alpha2 = w v_brake / 2 pi)
+    _train_peak(make(), req.scalar_bound(), "dumbbell", "w", lambda peak: w * req.scalar_bound() / peak)
+    fit = _train_fits(make, req)
+    return Design(make=make, info={"w": w, "n": n, **fit})
+
+
+def _build_bean(req: DesignRequest) -> Design:
+    kw = {k: float(v) for k, v in req.params.items() if v is not None and k in ("alpha3", "beta", "eps")}
+    kw["damping"] = _damping_of(req)
+    w1, w2 = float(req.params["w1"]), float(req.params["w2"])
+    n = req.turns or 1
+
+    def make() -> BeanTrain:
+        return BeanTrain(w1, w2, n, **kw)
+
+    def largest_w1(peak: float) -> float:
+        # the arcs scale with 1 / (1/w1 + 1/w2) (a net impulse v0 over pi (1/w1 + 1/w2))
+        inv = peak * (1.0 / w1 + 1.0 / w2) / req.scalar_bound() - 1.0 / w2
+        return 1.0 / inv if inv > 0 else float("nan")
+
+    _train_peak(make(), req.scalar_bound(), "bean", "w1", largest_w1)
+    fit = _train_fits(make, req)
+    return Design(make=make, info={"w1": w1, "w2": w2, "n": n, **fit})
+
+
+_TURN_MOVES = "turn n times at a stable equilibrium (down) and come to rest"
+
+DUMBBELL = ControllerSpec(
+    "dumbbell", frozenset({"turn"}),
+    {"w": ParamSpec("number", 20.0, "pulse frequency w (Thm 2.3.1: large); the pulses peak at w v0 / pi, "
+                    "v0 = 2 pi c (2 pi at damping 1): lower w to fit the bound"),
+     "alpha3": ParamSpec("number", None, "rest scale alpha3 (small)"),
+     "beta2": ParamSpec("number", None, "final rest slope beta2: the final rest lasts alpha3 / beta2 "
+                        "(default 12.5 / sigma(c) s, 25 s at damping 1)"),
+     "eps": ParamSpec("number", None, "strip width eps of Def. 2.3.1")},
+    _build_dumbbell, "dumbbell pulse train of Def. 2.3.1 with the parameters of Thm 2.3.1, redone for the "
+    "plant's damping c >= 0.05; checked by simulation from the atom's point",
+    plants=DAMPED_PENDULUM, moves=_TURN_MOVES)
+
+BEAN = ControllerSpec(
+    "bean", frozenset({"turn"}),
+    {"w1": ParamSpec("number", 10.0, "slow arc frequency w1; lower it to fit the bound"),
+     "w2": ParamSpec("number", 100.0, "fast arc frequency w2 >> w1"),
+     "alpha3": ParamSpec("number", None, "rest scale alpha3"),
+     "beta": ParamSpec("number", None, "rest slope beta: the rest lasts 2 alpha3 / beta "
+                       "(default 12.5 / sigma(c) s, 25 s at damping 1)"),
+     "eps": ParamSpec("number", None, "strip width eps")},
+    _build_bean, "bean pulse train of Def. 2.3.2 (Thm 2.3.2), net impulse v0 of the damping c >= 0.05; "
+    "checked by simulation from the atom's point",
+    plants=DAMPED_PENDULUM, moves=_TURN_MOVES)

@@ -29,7 +29,6 @@ from typing import cast
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from dmdl.control import base as _base
 from dmdl.control.base import wrapped_error
 from dmdl.control.lqr import DEFAULT_TOL, _numeric, _pair, _square, _symmetric
 from dmdl.errors import ControlDesignError, ParameterError, ShapeError
@@ -418,14 +417,9 @@ class Region:
             else:
                 M = self.K
             fast = (np.ascontiguousarray(M), math.sqrt(self.alpha0),
-                    tuple(int(i) for i in np.flatnonzero(self.angles)), self.center.copy(),
-                    self.angles.astype(np.uint8))
+                    tuple(int(i) for i in np.flatnonzero(self.angles)), self.center.copy())
             self._fast = fast
-        M, r0, ang, c, mask = fast
-        kern = _base.kernels
-        if kern is not None and self.limit is None and x.flags.c_contiguous and x.dtype == np.float64:
-            # the common case, one compiled call (dmdl/control/_kernels.c)
-            return (r0 - math.sqrt(max(kern.quad(x, c, mask, M), 0.0))) / r0
+        M, r0, ang, c = fast
         dx = wrapped_error(x, c, ang)
         m = r0 - math.sqrt(max(float(M.dot(dx).dot(dx)), 0.0))
         if self.limit is not None:

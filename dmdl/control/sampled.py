@@ -52,21 +52,24 @@ __all__ = [
     "sampled_loop",
     "dlqr",
     "min_rate",
+    "DLQR",
 ]
 
 import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
+from dmdl.control.library import ControllerSpec, Design, DesignRequest, ParamSpec
 from dmdl.control.lqr import (
     DEFAULT_TOL,
     _check_design,
     _numeric,
     _pair,
     _weights,
+    input_weight,
+    state_weight,
 )
 from dmdl.errors import ControlDesignError, ParameterError, ShapeError
 
@@ -131,6 +134,8 @@ def zoh(A: ArrayLike, B: ArrayLike, dt: float) -> tuple[FloatArray, FloatArray]:
     M = np.zeros((n + m, n + m))
     M[:n, :n] = A_
     M[:n, n:] = B_
+    import scipy.linalg  # here, not at the top: dmdl's start-up does without scipy
+
     E = scipy.linalg.expm(M * h)
     return np.ascontiguousarray(E[:n, :n]), np.ascontiguousarray(E[:n, n:])
 
@@ -282,6 +287,8 @@ def dlqr(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike | float, dt: flo
         G[N - m:, :] = np.eye(m)  # u_k enters the buffer
     Qa = np.zeros((N, N))
     Qa[:n, :n] = Q_
+    import scipy.linalg
+
     try:
         S = scipy.linalg.solve_discrete_are(Phi0, G, Qa * h, R_ * h)
     except (np.linalg.LinAlgError, ValueError) as exc:
@@ -334,3 +341,35 @@ def min_rate(A: ArrayLike, B: ArrayLike, k: ArrayLike, delay: int = 0, *, lo: fl
     digits = 10.0 ** (math.floor(math.log10(hi_)) - 2)
     nice = math.ceil(hi_ / digits) * digits
     return nice if nice <= float(hi) and ok(nice) else hi_
+
+
+# -- the controller dlqr of a script (declared for dmdl.control.library) -------------------------
+
+
+def _build_dlqr(req: DesignRequest) -> Design:
+    # The discrete LQR of the zero-order-hold model at the script's rate.  With a delay the
+    # optimal law would also feed back the command in flight, which the hold's law
+    # u = u_eq - k dx + v cannot; the delay-free gain is used and hold_design checks it on the
+    # delayed loop.
+    from dmdl.control.hold import hold_design, lyapunov_for
+
+    A, B, _ = req.linearization()
+    k = dlqr(A, B, state_weight(req), input_weight(req), 1.0 / float(req.rate_hz)).k
+    poles = np.linalg.eigvals(A - B @ k)
+    if np.max(poles.real) >= 0:
+        # the region L below is the continuous one, from a Lyapunov matrix of A - Bk
+        worst = max(poles, key=lambda z: z.real)
+        raise ControlDesignError(
+            f"the discrete LQR gain at {float(req.rate_hz):g} Hz stabilises the sampled loop but not the "
+            f"continuous one (a pole at {worst.real:.4g}{worst.imag:+.4g}j), so the region of attraction "
+            "cannot be computed: raise the rate", code="not-stabilising")
+    return hold_design(req, k, lyapunov_for(A, B, k), A=A, B=B, sampled_design=True)
+
+
+DLQR = ControllerSpec(
+    "dlqr", frozenset({"hold"}),
+    {"Q": ParamSpec("matrix", None, "state weight (default identity)"),
+     "R": ParamSpec("matrix", None, "input weight (default 1)")},
+    _build_dlqr, "discrete-time LQR on the zero-order-hold model at the script's rate, u_k = -K dx_k "
+    "(the sampled loop the executor runs)",
+    moves="holds any stationary point whose sampled linearisation it stabilises")

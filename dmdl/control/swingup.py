@@ -15,14 +15,17 @@ hanging at rest, and is conserved under ``u = 0`` once ``theta1dot = 0``.
   + (theta2dot / w0^2) (1/2) sin(2 theta2) theta1dot^2`` with ``b = m2l2 L1 / I2``: the input
   couples with ``-cos theta2``, the opposite sign to the cart's.
 
-The sign of the coupling is not hard-coded per plant: it is read off the linearisation at the
-bottom, ``B[3] = db4`` at ``down`` (cart: ``cos(pi) = -1``; rotary: ``-b cos(pi) = +b``), so that
+Nothing here depends on a plant's name: the link is asked of the plant,
+:meth:`~dmdl.plants.base.Plant.vertical_link` (the indices of its angle and rate, ``w0^2``, the
+names of its upright and hanging equilibria; None for a plant without one), so the laws serve any
+plant that has one.  The sign of the coupling is read off the linearisation at the bottom,
+``b4 = B[rate]`` at ``down`` (cart: ``cos(pi) = -1``; rotary: ``-b cos(pi) = +b``), so that
 ``dE/dt = -sign(b4_down) |.| u theta2dot cos theta2`` for both.
 """
 
 from __future__ import annotations
 
-__all__ = ["link_energy", "SwingUpPulse", "EnergyControl", "SWING_UP_PLANTS"]
+__all__ = ["link_energy", "vertical_link", "SwingUpPulse", "EnergyControl", "VERTICAL_LINK", "SWINGUP", "ENERGY"]
 
 import math
 from collections.abc import Callable
@@ -31,85 +34,118 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dmdl.control.base import Controller
-from dmdl.errors import ParameterError, ShapeError, UnknownNameError
+from dmdl.control.library import ControllerSpec, Design, DesignRequest, ParamSpec, PlantRule, at_point
+from dmdl.errors import ParameterError, ShapeError
 from dmdl.errors import positive as _positive
-from dmdl.plants.base import Plant, wrap_angle
-
-#: the plants whose vertical link has the energy of (4.35)
-SWING_UP_PLANTS: tuple[str, ...] = ("cart_pendulum", "rotary_pendulum")
-
-# Indices of (theta1, theta1dot, theta2, theta2dot) in both plants.
-_TH1D, _TH2, _TH2D = 1, 2, 3
+from dmdl.plants.base import Plant, VerticalLink, wrap_angle
 
 
-def _check_plant(plant: object) -> Plant:
+def _link_problem(plant: Plant) -> str | None:
+    """Why ``plant`` has no vertical link the swing-up can drive, in words, or None."""
+    link = plant.vertical_link()
+    n = plant.n_states
+    if link is None:
+        try:
+            default = type(plant)()
+        except Exception:  # noqa: BLE001 - a model that cannot be built without arguments
+            default = None
+        if default is not None and default.vertical_link() is not None:
+            changed = [f"{k} = {v:g}" for k, v in plant.params.items() if default.params.get(k) != v]
+            return (f"{plant.name} with {', '.join(changed) or 'these parameters'} has no vertical link that "
+                    "hangs down (its Plant.vertical_link() is None)")
+        return f"{plant.name} has no single vertical link (its Plant.vertical_link() is None)"
+    if not isinstance(link, VerticalLink) or not (0 <= link.angle < n and 0 <= link.rate < n) \
+            or link.angle == link.rate or plant.n_inputs != 1:
+        return (f"{plant.name}.vertical_link() gives {link!r}: expected a VerticalLink whose angle and rate are two "
+                f"of its {n} states, on a plant with one input")
+    if not (math.isfinite(float(link.w0sq)) and link.w0sq > 0):
+        return f"the vertical link of {plant.name} has w0^2 = {link.w0sq:g}: expected w0^2 > 0 (a link that hangs down)"
+    for name in (link.up, link.down):
+        if name not in plant.equilibria:
+            return f"the vertical link of {plant.name} names the equilibrium {name!r}, which the plant does not have"
+    return None
+
+
+def vertical_link(plant: object) -> VerticalLink:
+    """The plant's single vertical link (:meth:`~dmdl.plants.base.Plant.vertical_link`), checked.
+
+    It is what the swing-up laws and the link energy (4.35) act on: the indices of the link's
+    angle (0 upright, pi hanging) and rate, ``w0^2`` (the time normalisation), and the names of
+    the upright and hanging equilibria.
+
+    Raises
+    ------
+    ParameterError
+        ``wrong-plant`` for a plant without such a link (``vertical_link()`` is None, or its link
+        is malformed); a plain ``bad-parameter`` for an object that is not a plant.
+    """
     if not isinstance(plant, Plant):
         raise ParameterError(f"swing-up: expected a Plant (dmdl.plants.load(...)), got {type(plant).__name__}")
-    if plant.name not in SWING_UP_PLANTS:
-        raise UnknownNameError("plant for swing-up (single vertical link)", plant.name, SWING_UP_PLANTS)
-    return plant
+    problem = _link_problem(plant)
+    if problem is not None:
+        raise ParameterError(f"swing-up (4.35) drives a single vertical link: {problem}", code="wrong-plant")
+    link = plant.vertical_link()
+    assert link is not None  # _link_problem said so
+    return link
 
 
-def _natural_frequency_sq(plant: Plant) -> float:
-    """``w0^2`` of the time normalisation: 1 for the (already normalised) cart, ``m2l2 g / I2`` for the rotary."""
-    if plant.name == "cart_pendulum":
-        return 1.0
-    p = plant.params
-    w0sq = p["m2l2"] * p["g"] / p["I2"]
-    if not w0sq > 0:
-        raise ParameterError(
-            f"swing-up of {plant.name}: expected m2l2 g / I2 > 0 (a link that hangs down), got {w0sq}"
-        )
-    return float(w0sq)
+#: the plants the swing-up laws serve: those with a single vertical link (asked of the plant)
+VERTICAL_LINK = PlantRule(
+    "plants with a single vertical link (`Plant.vertical_link()`)",
+    lambda plant: _link_problem(plant) is None,
+    reason=lambda controller, plant: f"{controller} swings up a single vertical link (4.35): {_link_problem(plant)}",
+)
 
 
 def link_energy(plant: Plant) -> Callable[[ArrayLike], NDArray[np.float64] | float]:
-    """The normalised energy ``E(x)`` of the vertical link, (4.35) with its square restored.
+    """The normalised energy ``E(x)`` of the plant's vertical link, (4.35) with its square restored.
 
-    ``E = (1/2) (theta2dot / w0)^2 + cos theta2`` with ``w0 = 1`` for ``cart_pendulum`` and
-    ``w0^2 = m2l2 g / I2`` for ``rotary_pendulum`` (time scaled by ``w0``), so that ``E = 1``
-    upright at rest and ``E = -1`` hanging at rest for both.
+    ``E = (1/2) (rate / w0)^2 + cos(angle)`` for the link of :func:`vertical_link` (time scaled
+    by ``w0``): ``w0 = 1`` for ``cart_pendulum`` (3.19), already normalised, and
+    ``w0^2 = m2l2 g / I2`` for ``rotary_pendulum`` (3.16), so that ``E = 1`` upright at rest and
+    ``E = -1`` hanging at rest for both.
 
     Returns
     -------
     energy : callable
-        ``energy(x)`` for ``x`` of shape ``(4,)`` (returns a float) or ``(N, 4)`` (returns ``(N,)``).
+        ``energy(x)`` for ``x`` of shape ``(n,)`` (returns a float) or ``(N, n)`` (returns ``(N,)``).
 
     Raises
     ------
-    UnknownNameError
-        for a plant without a single vertical link of this kind.
     ParameterError
-        for a rotary pendulum whose parameters give ``m2l2 g / I2 <= 0``.
+        ``wrong-plant`` for a plant without a single vertical link (``Plant.vertical_link()`` is
+        None: the damped pendulum, the double pendulums, a rotary pendulum whose parameters give
+        ``m2l2 g / I2 <= 0``).
     """
-    plant = _check_plant(plant)
-    inv_w0sq = 1.0 / _natural_frequency_sq(plant)
+    link = vertical_link(plant)
+    inv_w0sq = 1.0 / float(link.w0sq)
+    n, ia, ir = plant.n_states, link.angle, link.rate
 
     def energy(x: ArrayLike) -> NDArray[np.float64] | float:
         xa = np.asarray(x, dtype=float)
-        if xa.shape == (4,):
+        if xa.shape == (n,):
             # one state (the controller's hot path): scalar math, no array temporaries
-            w = float(xa[_TH2D])
-            return 0.5 * inv_w0sq * w * w + math.cos(float(xa[_TH2]))
-        if xa.shape[-1:] != (4,) or xa.ndim not in (1, 2):
-            raise ShapeError(f"link energy of {plant.name}: expected x of shape (4,) or (N, 4), got {xa.shape}")
-        e = 0.5 * inv_w0sq * xa[..., _TH2D] ** 2 + np.cos(xa[..., _TH2])
+            w = float(xa[ir])
+            return 0.5 * inv_w0sq * w * w + math.cos(float(xa[ia]))
+        if xa.shape[-1:] != (n,) or xa.ndim not in (1, 2):
+            raise ShapeError(f"link energy of {plant.name}: expected x of shape ({n},) or (N, {n}), got {xa.shape}")
+        e = 0.5 * inv_w0sq * xa[..., ir] ** 2 + np.cos(xa[..., ia])
         return float(e) if xa.ndim == 1 else e
 
     energy.__doc__ = f"Normalised link energy (4.35) of {plant.name}: 1 up at rest, -1 down at rest."
     return energy
 
 
-def _coupling_sign(plant: Plant) -> float:
-    """``sign(b4)`` at the bottom: -1 for the cart (``cos pi``), +1 for the rotary (``-b cos pi``)."""
-    _, B = plant.linearize("down")
-    b4 = float(B[_TH2D, 0])
+def _coupling_sign(plant: Plant, link: VerticalLink) -> float:
+    """``sign(b4)`` at the bottom, ``b4 = B[rate]`` at the link's hanging equilibrium: -1 for the
+    cart (``cos pi``), +1 for the rotary (``-b cos pi``)."""
+    _, B = plant.linearize(link.down)
+    b4 = float(B[link.rate, 0])
     if b4 == 0.0:
         raise ParameterError(
             f"swing-up of {plant.name}: the input does not reach the vertical link at the bottom (b4 = 0)"
         )
     return math.copysign(1.0, b4)
-
 
 
 def _check_delta(delta: object) -> float:
@@ -119,9 +155,9 @@ def _check_delta(delta: object) -> float:
     return d
 
 
-def _check_state(name: str, x: NDArray) -> NDArray:
-    if x.shape != (4,):
-        raise ShapeError(f"{name}: expected x of shape (4,), got {x.shape}")
+def _check_state(name: str, x: NDArray, n: int) -> NDArray:
+    if x.shape != (n,):
+        raise ShapeError(f"{name}: expected x of shape ({n},), got {x.shape}")
     if not all(map(math.isfinite, x.tolist())):
         raise ParameterError(f"{name}: expected a finite state, got {x.tolist()}")
     return x
@@ -164,7 +200,8 @@ class SwingUpPulse(Controller):
     Parameters
     ----------
     plant : Plant
-        ``cart_pendulum`` or ``rotary_pendulum``.
+        A plant with a single vertical link (:func:`vertical_link`): ``cart_pendulum``,
+        ``rotary_pendulum``.
     u_max : float, optional
         Pulse height; defaults to the plant's bound.
     h : float
@@ -185,16 +222,18 @@ class SwingUpPulse(Controller):
 
     def __init__(self, plant: Plant, u_max: float | None = None, h: float = 0.1, delta: float = 0.02) -> None:
         super().__init__(1)
-        self.plant = _check_plant(plant)
+        self.link = vertical_link(plant)
+        self.plant = plant
+        self._n, self._angle, self._rate = plant.n_states, self.link.angle, self.link.rate
         self.u_max = _positive("u_max", plant.u_max[0] if u_max is None else u_max)
         self.h = _positive("h", h)
         self.delta = _check_delta(delta)
         self.energy = link_energy(plant)
-        self._sigma = _coupling_sign(plant)
-        self._w0 = math.sqrt(_natural_frequency_sq(plant))
-        _, B = plant.linearize("down")
+        self._sigma = _coupling_sign(plant, self.link)
+        self._w0 = math.sqrt(self.link.w0sq)
+        _, B = plant.linearize(self.link.down)
         # The pulse height in normalised units: theta2'' = sin theta2 - kappa s (time w0 t).
-        self._kappa = abs(float(B[_TH2D, 0])) * self.u_max / self._w0**2
+        self._kappa = abs(float(B[self._rate, 0])) * self.u_max / self._w0**2
         self._clear()
 
     # -- state ---------------------------------------------------------------------------
@@ -213,7 +252,7 @@ class SwingUpPulse(Controller):
 
     def _reset(self, x: NDArray) -> None:
         self._clear()
-        _check_state("SwingUpPulse", x)
+        _check_state("SwingUpPulse", x, self._n)
         self._update_phase(float(self.energy(x)))
 
     # -- law -----------------------------------------------------------------------------
@@ -275,11 +314,11 @@ class SwingUpPulse(Controller):
         self._pulse_sign = 0.0
 
     def _u(self, t: float, x: NDArray) -> NDArray:
-        _check_state("SwingUpPulse", x)
+        _check_state("SwingUpPulse", x, self._n)
         if self._t_prev is not None and t > self._t_prev:
             self._dt = t - self._t_prev  # the sample period, as the executor runs it
         self._t_prev = t
-        below = float(x[_TH2]) - math.pi
+        below = float(x[self._angle]) - math.pi
         phi = (below + math.pi) % (2.0 * math.pi) - math.pi  # 0 at the bottom: wrap_angle, as a float
         prev, self._prev_phi = self._prev_phi, phi
         if self._pulse_sign:
@@ -293,7 +332,7 @@ class SwingUpPulse(Controller):
         self._update_phase(e)
         if self.phase == "coast":
             return np.zeros(1)
-        d = float(x[_TH2D])
+        d = float(x[self._rate])
         # A bottom pass: phi changes sign between samples without going round the top.
         crossed = prev is not None and (prev * phi < 0.0 or (phi == 0.0 and prev != 0.0)) and abs(phi - prev) < np.pi
         # Lemma 4.2.1: the first half accelerates the link along its motion (pump) or against it (brake).
@@ -330,7 +369,8 @@ class EnergyControl(Controller):
     Parameters
     ----------
     plant : Plant
-        ``cart_pendulum`` or ``rotary_pendulum``.
+        A plant with a single vertical link (:func:`vertical_link`): ``cart_pendulum``,
+        ``rotary_pendulum``.
     k : float
         Gain (> 0); large values make the law bang-bang, the fastest pumping under the bound.
     u_max : float, optional
@@ -343,7 +383,9 @@ class EnergyControl(Controller):
         Half-width (s) of the pulse pair that starts the motion from rest at the bottom.
     arm : (float, float)
         ``(k_theta1, k_theta1dot) >= 0``, the weak arm term used while pumping; ``(0, 0)`` is the
-        plain Astrom-Furuta law.
+        plain Astrom-Furuta law.  It acts on the first two states, the base of (3.16)/(3.19)
+        (the arm's angle and rate, the cart's position and speed), so it needs a plant whose
+        vertical link is not among them.
     """
 
     phases = ("pump", "coast")
@@ -363,7 +405,9 @@ class EnergyControl(Controller):
         arm: tuple[float, float] = (0.0, 0.0),
     ) -> None:
         super().__init__(1)
-        self.plant = _check_plant(plant)
+        self.link = vertical_link(plant)
+        self.plant = plant
+        self._n, self._angle, self._rate = plant.n_states, self.link.angle, self.link.rate
         self.k = _positive("k", k)
         self.u_max = _positive("u_max", plant.u_max[0] if u_max is None else u_max)
         try:
@@ -380,14 +424,17 @@ class EnergyControl(Controller):
             raise ParameterError(f"arm: expected two gains (k_theta1, k_theta1dot), got {arm!r}") from None
         if not (math.isfinite(kp) and math.isfinite(kd)) or kp < 0 or kd < 0:
             raise ParameterError(f"arm: expected finite gains >= 0, got {(kp, kd)}")
+        if (kp or kd) and {0, 1} & {self._angle, self._rate}:
+            raise ParameterError(f"arm: the arm term acts on the states 0 and 1, which are the vertical link of "
+                                 f"{plant.name}: leave it at (0, 0)")
         self.arm = (kp, kd)
         self.energy = link_energy(plant)
-        self._sigma = _coupling_sign(plant)
+        self._sigma = _coupling_sign(plant, self.link)
         self._kick_start: float | None = None
         self._kick_switch: float | None = None
 
     def _reset(self, x: NDArray) -> None:
-        _check_state("EnergyControl", x)
+        _check_state("EnergyControl", x, self._n)
         self._kick_start = self._kick_switch = None
         self._update_phase(float(self.energy(x)))
 
@@ -411,7 +458,7 @@ class EnergyControl(Controller):
         return None
 
     def _u(self, t: float, x: NDArray) -> NDArray:
-        _check_state("EnergyControl", x)
+        _check_state("EnergyControl", x, self._n)
         if self._kick_start is not None:
             u = self._kick_value(t)
             if u is not None:
@@ -423,7 +470,59 @@ class EnergyControl(Controller):
         if self._kick_start is None and e + 1.0 <= 1e-12:
             self._kick_start, self._kick_switch = t, None
             return np.array([self.u_max])
-        v = self._sigma * self.k * (e - self.E0) * x[_TH2D] * math.cos(x[_TH2])
+        v = self._sigma * self.k * (e - self.E0) * x[self._rate] * math.cos(x[self._angle])
         # The arm term (a departure, off by default): keeps theta1 from drifting while pumping.
-        v -= self.arm[0] * float(wrap_angle(x[0])) + self.arm[1] * x[_TH1D]
+        v -= self.arm[0] * float(wrap_angle(x[0])) + self.arm[1] * x[1]
         return np.array([min(self.u_max, max(-self.u_max, v))])
+
+
+# -- the controllers swingup and energy of a script (declared for dmdl.control.library) ---------
+
+
+def _pumps_up(req: DesignRequest) -> str | None:
+    """The swing-up laws pump the link's energy (4.35) from below to E = 1, the upright at
+    rest: a move must start below the upright and end at it (the link's ``up``)."""
+    if req.kind != "move":
+        return None
+    link = vertical_link(req.plant)
+    energy = link_energy(req.plant)
+    e_src, e_tgt = float(energy(req.source)), float(energy(req.target))
+    if not abs(e_tgt - 1.0) <= 1e-6 or not at_point(req.plant, req.target, link.up):
+        return (f"it pumps the link up to the upright (energy E = 1): its move must end at {link.up}, "
+                f"not at a point of energy E = {e_tgt:.3g}")
+    if not e_src < 1.0 - 1e-6:
+        return "it pumps energy into a link below the upright: its move cannot start at the upright"
+    return None
+
+
+def _build_swingup(req: DesignRequest) -> Design:
+    u_max = req.scalar_bound()
+    h, delta = float(req.params["h"]), float(req.params["delta"])
+    height = u_max if req.params.get("u") is None else min(float(req.params["u"]), u_max)
+    SwingUpPulse(req.plant, height, h, delta)  # validate now: errors belong to the check
+    return Design(make=lambda: SwingUpPulse(req.plant, height, h, delta), info={"h": h, "delta": delta})
+
+
+def _build_energy(req: DesignRequest) -> Design:
+    u_max = req.scalar_bound()
+    k, delta = float(req.params["k"]), float(req.params["delta"])
+    EnergyControl(req.plant, k, u_max, delta=delta)
+    return Design(make=lambda: EnergyControl(req.plant, k, u_max, delta=delta), info={"k": k})
+
+
+_PUMP_MOVES = "move from a point below the upright (down) to up"
+
+SWINGUP = ControllerSpec(
+    "swingup", frozenset({"move"}),
+    {"h": ParamSpec("time", 0.1, "pulse half-width (Lemma 4.2.1)"),
+     "delta": ParamSpec("number", 0.02, "energy band 1 - delta <= E <= 1 + delta (Thm 4.2.1)"),
+     "u": ParamSpec("number", None, "pulse height (default: the input bound)")},
+    _build_swingup, "bounded pulse swing-up: pump at bottom passes, coast, brake (Lemma 4.2.1, Thm 4.2.1)",
+    plants=VERTICAL_LINK, moves=_PUMP_MOVES, serves=_pumps_up)
+
+ENERGY = ControllerSpec(
+    "energy", frozenset({"move"}),
+    {"k": ParamSpec("number", 10.0, "energy gain"),
+     "delta": ParamSpec("number", 0.02, "coast when abs(E - 1) < delta")},
+    _build_energy, "Astrom-Furuta energy control u = sat(k (E - 1) theta2dot cos theta2)",
+    plants=VERTICAL_LINK, moves=_PUMP_MOVES, serves=_pumps_up)

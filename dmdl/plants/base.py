@@ -34,7 +34,7 @@ import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType, SimpleNamespace
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -46,7 +46,7 @@ FloatArray = NDArray[np.float64]
 
 def _overrides(cls: type) -> set[str]:
     """The names among ``_f``, ``_f1``, ``rhs`` that ``cls`` defines below :class:`Plant`."""
-    out = set()
+    out: set[str] = set()
     for k in cls.__mro__:
         if k is Plant:
             break
@@ -174,7 +174,7 @@ class Plant:
     def _setup(self) -> None:
         """Derive constants from ``self.params`` (called once by ``__init__``)."""
 
-    equations: ClassVar[Callable[..., tuple[object, ...]] | None] = None
+    equations: ClassVar[Callable[..., Any] | None] = None
     """The one definition of the vector field, ``equations(x, u, k, m) -> (xdot_0, ...)`` (a
     staticmethod; see :mod:`dmdl.plants.model`)."""
 

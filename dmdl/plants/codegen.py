@@ -132,8 +132,12 @@ def c_function(name: str, tr: Trace, comment: str = "") -> str:
 
 
 def _trace_plant(plant: Plant) -> Trace:
-    cls = type(plant)
-    return trace(cls.equations, plant.n_states, plant.n_inputs, tuple(plant.constants()))  # type: ignore[attr-defined]
+    eqs = type(plant).equations
+    if eqs is None:
+        from dmdl.plants.model import ModelFormError
+
+        raise ModelFormError(f"{type(plant).__qualname__} has no equations to trace")
+    return trace(eqs, plant.n_states, plant.n_inputs, tuple(plant.constants()))
 
 
 def _c_ident(key: str) -> str:
