@@ -65,21 +65,28 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 @functools.lru_cache(maxsize=1)
-def _catalogue() -> tuple[Plant, ...]:
-    """The catalogue's plants with their default parameters (what a rule on plants is shown on)."""
-    from dmdl.plants import CATALOGUE, load
+def _catalogue(user: bool = True) -> tuple[Plant, ...]:
+    """Every plant that loads (the catalogue's, then those of installed packages) with its default
+    parameters: what a rule on plants is shown on."""
+    from dmdl.plants import PlantEntryPointError, load, names
 
-    return tuple(load(name) for name in CATALOGUE)
+    out = []
+    for name in names(user=user):
+        try:
+            out.append(load(name))
+        except PlantEntryPointError:  # `dmdl plants` reports it; here it just serves nothing
+            continue
+    return tuple(out)
 
 
-def served_plants(c: ControllerSpec) -> list[str] | None:
-    """The plants of the catalogue (default parameters) that controller ``c`` serves; None: every
-    plant.  A rule on what the plant provides serves any other plant that provides it too."""
+def served_plants(c: ControllerSpec, *, user: bool = True) -> list[str] | None:
+    """The plants (the catalogue's and installed ones, default parameters) that controller ``c``
+    serves; None: every plant.  A rule on what the plant provides serves any other plant that provides it too."""
     if c.plants is None:
         return None
     if c.plants.names is not None:
         return sorted(c.plants.names)
-    return sorted(p.name for p in _catalogue() if c.refuses_plant(p) is None)
+    return sorted(p.name for p in _catalogue(user) if c.refuses_plant(p) is None)
 
 
 def controller_record(name: str) -> dict[str, Any]:
@@ -101,8 +108,8 @@ def controller_record(name: str) -> dict[str, Any]:
     }
 
 
-def _plants_cell(c: ControllerSpec) -> str:
-    served = served_plants(c)
+def _plants_cell(c: ControllerSpec, user: bool = True) -> str:
+    served = served_plants(c, user=user)
     if served is None:
         return "every plant"
     listed = ", ".join(f"`{p}`" for p in served) or "none of the catalogue"
@@ -127,7 +134,7 @@ def markdown_table() -> str:
     for c in library.CONTROLLERS.values():
         if library.origin(c.name) != library.BUILTIN:
             continue
-        rows.append(f"| `{c.name}` | {', '.join(sorted(c.kinds))} | {_plants_cell(c)} | {c.moves} | {params(c)} "
+        rows.append(f"| `{c.name}` | {', '.join(sorted(c.kinds))} | {_plants_cell(c, user=False)} | {c.moves} | {params(c)} "
                     f"| {c.doc} |")
     return "\n".join(rows)
 
@@ -167,9 +174,9 @@ def run(args: argparse.Namespace) -> int:
         console = Console(highlight=False)
         console.print(f"[bold]{rec['name']}[/bold]: {rec['doc']}", markup=True)
         console.print(f"origin: {rec['origin']}", markup=False)
-        plants = "every plant" if rec["plants"] is None else ", ".join(rec["plants"]) or "none of the catalogue"
+        plants = "every plant" if rec["plants"] is None else ", ".join(rec["plants"]) or "none of the installed plants"
         if rec["plants_rule"] is not None and rec["plants_rule"] != " and ".join(f"plant {p}" for p in rec["plants"]):
-            plants = f"{rec['plants_rule']} (of the catalogue: {plants})"
+            plants = f"{rec['plants_rule']} (of the installed plants: {plants})"
         console.print(f"serves: {', '.join(rec['kinds'])} atoms, on {plants}", markup=False)
         if rec["moves"]:
             console.print(f"moves: {rec['moves']}", markup=False)
