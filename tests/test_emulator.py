@@ -536,15 +536,16 @@ def test_device_dynamics_match_an_independent_integration(armed):
     from dmdl.plants.integrate import NativeIntegrator, native_available
 
     emu = RigEmulator("rotary_pendulum", initial_state=[0.1, 0.5, 2.8, -0.4])
+    physics = emu.physics  # the physics part of the emulator, on its own
     if native_available():
-        assert isinstance(emu._held, NativeIntegrator)
-    emu.armed, emu._u_cmd = armed, 3.0
+        assert isinstance(physics._held, NativeIntegrator)
+    physics.set_law(armed, 3.0)
     plant, x0 = emu.plant, emu.state
-    seg = emu._solve(0.05, dense=True)
+    seg = physics.solve(0.05, dense=True)
     assert seg is not None and seg.t1 == pytest.approx(0.05)
 
     def law(y):
-        return emu._control(y)
+        return physics.control(y)
 
     ref = solve_ivp(lambda _t, y: plant.f(y, law(y)), (0.0, 0.05), x0, method="DOP853",
                     rtol=1e-12, atol=1e-13, dense_output=True)

@@ -1,15 +1,28 @@
 """Run a :class:`~dmdl.automaton.plan.Plan` as a hybrid automaton on a plant backend.
 
-The control law is sampled and held at the plan's rate, as on the rig.  At each sample the
-executor, in this order: checks the state is finite; checks the running hold's invariant
-(leaving its region of attraction is a fault unless the script says otherwise); evaluates the
-ending conditions of the running atom (duration, ``until`` guard, a train's natural end, the
-run's total time) and takes every transition that fires, hybrid time ``(t, j)`` counting the
-jumps; asks the controller for ``u``; saturates it; logs the row; steps the backend.
+The control law is sampled and held at the plan's rate, as on the rig.  At each sample
+(:meth:`Executor.sample`) the executor, in this order:
 
-In simulation a guard that fires at a sample is also located in continuous time on the
-integrator's dense output (reported as ``t_located``); the next mode starts at the sample, as
-on hardware, or at the located time with ``continuous=True``.
+1. **invariant**: checks the state is finite and the running hold's invariant (leaving its
+   region of attraction is a fault unless the script says otherwise), and the run's own end;
+2. **transitions**: evaluates the ending conditions of the running atom (duration, ``until``
+   guard, a train's natural end) and takes every transition that fires, hybrid time ``(t, j)``
+   counting the jumps;
+3. **input**: asks the controller for ``u`` and saturates it (a rig gets its COMMAND now);
+4. **publish**: logs the row and tells the observer;
+5. **advance**: steps the backend to the next sample.
+
+The backend is used through its declared interface only (:class:`~dmdl.automaton.backend.Backend`):
+its :class:`~dmdl.automaton.backend.Capabilities`, read once, say whether a guard can be
+located between samples, whether the input is sent before the row is logged, and whether the
+backend keeps its own clock.  In simulation a guard that fires at a sample is also located in
+continuous time on the integrator's dense output (reported as ``t_located``); the next mode
+starts at the sample, as on hardware, or at the located time with ``continuous=True``.
+
+The REPL's live mode (``live=True``) drives the same executor through a public API:
+:attr:`Executor.active` (the running atom, read-only), :attr:`Executor.queued`,
+:meth:`Executor.append`, :meth:`Executor.halt`, :meth:`Executor.make_safe`,
+:meth:`Executor.resync`, :meth:`Executor.attach_log`.
 
 Zeno behaviour and chattering end the run with a fault naming the guard, the mode and the
 state: more than ``max_jumps_per_instant`` transitions at one sample, or more than
@@ -34,7 +47,7 @@ Memory is bounded on a run of any length: of the transitions, the first and the 
 
 from __future__ import annotations
 
-__all__ = ["RunResult", "Executor", "run_plan", "Observer"]
+__all__ = ["RunResult", "Executor", "run_plan", "Observer", "ActiveAtom"]
 
 import math
 import time
@@ -46,11 +59,11 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import brentq
 
+from dmdl.automaton.backend import Backend
 from dmdl.automaton.guards import Guard, GuardContext, GuardError
 from dmdl.automaton.plan import AtomPlan, Plan
 from dmdl.errors import DmdlError, PlantFault
 from dmdl.io.log import RunLog
-from dmdl.plants.sim import Backend
 
 
 @dataclass
@@ -133,8 +146,34 @@ class _Active:
         return self.plan.name
 
 
+@dataclass(frozen=True)
+class ActiveAtom:
+    """The running atom as the live REPL sees it (:attr:`Executor.active`): a read-only copy.
+
+    ``index`` is its place in the executor's string, ``mode`` the automaton's mode
+    (``pump.coast`` for a phase), ``t_start`` when it began (run time), ``idle`` whether it is
+    the string's last hold kept running between fragments, and ``plan`` its :class:`AtomPlan`.
+    """
+
+    index: int
+    mode: str
+    t_start: float
+    idle: bool
+    plan: AtomPlan
+
+    @property
+    def name(self) -> str:
+        return self.plan.name
+
+
 class Executor:
-    """Drives a plan on a backend; see the module docstring for the order of events."""
+    """Drives a plan on a backend; see the module docstring for the order of events.
+
+    The backend is used only through :class:`~dmdl.automaton.backend.Backend`; its
+    :class:`~dmdl.automaton.backend.Capabilities` are read once, here (``capabilities``).
+    ``t``, ``x``, ``u`` (the sample being processed: run time, measured state, input), ``j``
+    and ``samples`` are for reading; the live API (module docstring) changes the run.
+    """
 
     def __init__(
         self,
@@ -153,13 +192,15 @@ class Executor:
     ) -> None:
         self.plan = plan
         self.backend = backend
+        self.capabilities = caps = backend.capabilities
         self.plant = plan.plant
         self.log = log
         self.observer = observer or Observer()
         self.until = until
-        self.can_locate = bool(getattr(backend, "can_locate", False))
-        self.continuous = continuous and self.can_locate
-        self.realtime = realtime
+        self.can_locate = caps.can_locate
+        self.continuous = continuous and caps.can_locate
+        # pace by the wall clock: asked for, and the backend does not keep its own clock
+        self.realtime = realtime and not caps.realtime
         self.max_jumps_per_instant = max_jumps_per_instant
         self.max_jumps_per_second = max_jumps_per_second
         self.transitions: list[dict[str, Any]] = []
@@ -175,7 +216,7 @@ class Executor:
         self.live = live  # the REPL: the run does not end with the string (see sample())
         self.t, self.x = 0.0, plan.x0.copy()
         self.u = np.zeros(self.plant.n_inputs)
-        self.act: _Active | None = None
+        self._act: _Active | None = None
         self.t_prev: float | None = None
 
     # -- helpers ---------------------------------------------------------------------------
@@ -224,7 +265,7 @@ class Executor:
         if not (self.can_locate and guard.locatable):
             return None
         try:
-            dense = self.backend.dense()  # type: ignore[attr-defined]
+            dense = self.backend.dense()
             off = self._t0  # backend clock minus run clock
 
             def g(t: float) -> float:
@@ -267,7 +308,7 @@ class Executor:
         """A limit of the run (``by``) is reached at this sample: the string has finished (the
         run completes) or not (it is cut, recorded in ``self.cut``); a final hold that never
         caught its state is a fault."""
-        act = self.act
+        act = self._act
         if act is None or ctx is None:
             return  # a string with no atoms: nothing to cut
         a = act.plan
@@ -290,60 +331,71 @@ class Executor:
                     "not_run": [p.name for p in self.plan.atoms[act.index + 1:]]}
         self._close_atom(t, by)
 
-    # -- the run ---------------------------------------------------------------------------
+    # -- the live API (the REPL) -----------------------------------------------------------
 
-    def start(self) -> None:
-        """Take the first sample and begin the first atom (if the string has one)."""
-        plan = self.plan
-        self.u = np.zeros(self.plant.n_inputs)
-        self.t, self.x = 0.0, plan.x0.copy()
-        self.t_prev = None
-        self.act = None
-        self._wall0 = time.monotonic()
-        # per-run constants of the sample loop (looked up once, not at every sample)
-        self._send = None if self.realtime else getattr(self.backend, "send_command", None)
-        self._zero_u = np.zeros(self.plant.n_inputs)
-        self._zero_u.setflags(write=False)
-        self._u_lim = float(plan.u_max[0]) if plan.u_max.size == 1 else None
-        t_dev, x = self.backend.start(plan.x0.copy())
-        # a rig's clock starts wherever the board's does: run time counts from its first sample
-        self._t0 = float(t_dev)
-        self.t, self.x = 0.0, np.asarray(x, dtype=float)
-        if plan.atoms:
-            self.act = self._begin(0, self.t, self.x, self.u)
+    @property
+    def active(self) -> ActiveAtom | None:
+        """The running atom (a read-only copy), or None in the safe behaviour."""
+        a = self._act
+        if a is None:
+            return None
+        return ActiveAtom(a.index, a.mode, a.t_start, a.idle, a.plan)
+
+    @property
+    def queued(self) -> tuple[AtomPlan, ...]:
+        """The atoms queued after the running one (none when it is the idle hold or safe)."""
+        a = self._act
+        if a is None or a.idle:
+            return ()
+        return tuple(self.plan.atoms[a.index + 1:])
+
+    def attach_log(self, log: RunLog | None) -> RunLog | None:
+        """Log every sample from the next one to ``log`` (None: stop logging); returns the log
+        it replaces, which the caller closes."""
+        old, self.log = self.log, log
+        return old
 
     def open_ended(self) -> bool:
         """True when the running atom is the string's last and a hold with no duration or guard:
         it would hold forever, so in live mode it counts as the idle hold."""
-        a = self.act
+        a = self._act
         if a is None or a.idle:
             return False
         p = a.plan
         return (p.kind == "hold" and p.duration is None and p.make_until is None
                 and a.index == len(self.plan.atoms) - 1)
 
-    def append(self, atoms: list[AtomPlan]) -> None:
+    def append(self, atoms: list[AtomPlan]) -> int:
         """Extend the string while it runs (the live REPL); the next sample may start them.
+        Returns the index in the string of the first atom appended.
 
-        An idle hold, an open-ended last hold or the safe state hands over at once.
+        An idle hold, an open-ended last hold or the safe state hands over at once; from the
+        safe state the backend first leaves its safe stop (a rig re-arms, and its first armed
+        sample is the state the atoms start from).
         """
-        if self.live and self.open_ended():
-            self.act.idle = True  # type: ignore[union-attr]
+        act = self._act
+        if act is not None and self.live and self.open_ended():
+            act.idle = True
+        if act is None:
+            measured = self.backend.resume()
+            if measured is not None:
+                self.resync(*measured)
+        first = len(self.plan.atoms)
         self.plan.atoms.extend(atoms)
-        if self.act is None or self.act.idle:
-            nxt = len(self.plan.atoms) - len(atoms)
-            src = self.act.mode if self.act is not None else "safe"
-            if self.act is not None:
+        if act is None or act.idle:
+            src = act.mode if act is not None else "safe"
+            if act is not None:
                 self._close_atom(self.t, "next fragment")
-            self.act = self._begin(nxt, self.t, self.x, self.u)
-            self._jump(self.t, src, self.act.mode, "next fragment", self.x)
+            self._act = self._begin(first, self.t, self.x, self.u)
+            self._jump(self.t, src, self._act.mode, "next fragment", self.x)
+        return first
 
     def halt(self, why: str, *, keep_hold: bool = True) -> list[str]:
         """End the running atom now and drop the atoms queued after it (the live REPL's Ctrl-C,
         or a fragment's time limit).  A hold keeps holding (idle) when ``keep_hold``; anything
         else hands the plant to its safe behaviour (:meth:`make_safe`).  Returns the dropped names.
         """
-        act = self.act
+        act = self._act
         if act is None:
             return []
         dropped = [a.name for a in self.plan.atoms[act.index + 1:]]
@@ -359,62 +411,113 @@ class Executor:
 
     def make_safe(self, why: str) -> None:
         """No atom and nothing queued: u = 0 from the next sample, and ``backend.safe_stop()``
-        (DISARM on a rig) when the backend has one."""
-        act = self.act
+        (DISARM on a rig)."""
+        act = self._act
         if act is not None:
             del self.plan.atoms[act.index + 1:]
             self._close_atom(self.t, why)
-            self.act = None
+            self._act = None
             try:
                 self._jump(self.t, act.mode + (" (holding)" if act.idle else ""), "safe", why, self.x)
             except _Fault:
                 pass  # a chattering count must not keep the plant from being made safe
-        safe = getattr(self.backend, "safe_stop", None)
-        if safe is not None:
-            safe()
+        self.backend.safe_stop()
 
     def resync(self, t_dev: float, x: NDArray) -> None:
-        """Take a new measurement from outside the loop (a rig re-armed after a safe stop)."""
+        """Take a new measurement from outside the loop (a rig re-armed after a safe stop, a
+        simulated plant kicked): ``t_dev`` on the backend's clock, ``x`` the state."""
         self.t, self.x = float(t_dev) - self._t0, np.asarray(x, dtype=float)
+
+    # -- the run ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Take the first sample and begin the first atom (if the string has one)."""
+        plan = self.plan
+        self.u = np.zeros(self.plant.n_inputs)
+        self.t, self.x = 0.0, plan.x0.copy()
+        self.t_prev = None
+        self._act = None
+        self._wall0 = time.monotonic()
+        # per-run constants of the sample loop (looked up once, not at every sample)
+        self._split = self.capabilities.split_step
+        self._zero_u = np.zeros(self.plant.n_inputs)
+        self._zero_u.setflags(write=False)
+        self._u_lim = float(plan.u_max[0]) if plan.u_max.size == 1 else None
+        t_dev, x = self.backend.start(plan.x0.copy())
+        # a rig's clock starts wherever the board's does: run time counts from its first sample
+        self._t0 = float(t_dev)
+        self.t, self.x = 0.0, np.asarray(x, dtype=float)
+        if plan.atoms:
+            self._act = self._begin(0, self.t, self.x, self.u)
 
     def sample(self) -> bool:
         """Process the sample at ``(t, x)`` and step the backend; False when the run has ended.
 
+        The five steps of the module docstring: :meth:`_check_invariant` (and the run's own
+        end), :meth:`_transitions`, :meth:`_input`, :meth:`_publish`, :meth:`_advance`.
+
         Raises the executor's internal fault (caught by :meth:`run`), ``PlantFault`` from the
         backend, or ``KeyboardInterrupt``.
         """
-        plan = self.plan
-        t, x, u, act = self.t, self.x, self.u, self.act
-        t0 = self._t0
+        t, x, act = self.t, self.x, self._act
+        ctx = self._check_invariant(act, t, x)
+        if not self.live and self._run_ends(t, x, ctx):
+            return False
+        moved = self._transitions(act, t, x, ctx)
+        if moved is None:
+            return False
+        act, t, x = moved
+        u, mode, atom = self._input(act, t, x)
+        if self._split:
+            self.backend.send_command(u)  # a rig gets its COMMAND before anything else
+        self._publish(t, mode, atom, u, x)
+        self._advance(t, u)
+        return True
+
+    def _check_invariant(self, act: _Active | None, t: float, x: NDArray) -> GuardContext | None:
+        """Step 1: the state is finite and the running hold stays in (or gets into) its region.
+        Returns the running atom's guard context (None in the safe behaviour)."""
         if not all(map(math.isfinite, x.tolist())):
             raise _Fault("non-finite", "the state is not finite", mode=act.mode if act else None, state=x)
-        ctx = None
-        if act is not None:
-            # the idle hold of live mode is watched too: leaving its region is still a fault
-            ctx = GuardContext(t - act.t_start, x, u)
-            if act.invariant is not None:
-                inside = act.invariant.value(ctx) >= 0
-                if inside:
-                    act.inv_entered = True
-                elif act.inv_entered and act.plan.on_exit == "fault":
-                    raise _Fault("left-region", f"left {act.invariant.description} "
-                                 f"{'while holding' if act.idle else 'during hold'} '{act.plan.name}'"
-                                 + (" between fragments" if act.idle else ""),
-                                 guard=act.invariant.description, mode=act.mode, state=x)
-                elif (not act.inv_entered and not self.live
-                      and t - act.t_start >= act.plan.catch_dwell - 1e-9):
-                    raise self._never_caught(act, x, f"within {act.plan.catch_dwell:g} s")
-        if not self.live:
-            # the run's own end first: `--until` at or past it does not cut the run
-            stop = None
-            if plan.duration is not None and t >= plan.duration - 1e-9:
-                stop, by_run = f"run for {plan.duration:g} s", True
-            elif self.until is not None and t >= self.until - 1e-9:
-                stop, by_run = f"--until {self.until:g} s", False
-            if stop is not None:
-                self._stop(t, x, ctx, stop, by_run)
-                return False
-        # every transition that fires at this sample (bounded: Zeno is a fault)
+        if act is None:
+            return None
+        # the idle hold of live mode is watched too: leaving its region is still a fault
+        ctx = GuardContext(t - act.t_start, x, self.u)
+        if act.invariant is not None:
+            inside = act.invariant.value(ctx) >= 0
+            if inside:
+                act.inv_entered = True
+            elif act.inv_entered and act.plan.on_exit == "fault":
+                raise _Fault("left-region", f"left {act.invariant.description} "
+                             f"{'while holding' if act.idle else 'during hold'} '{act.plan.name}'"
+                             + (" between fragments" if act.idle else ""),
+                             guard=act.invariant.description, mode=act.mode, state=x)
+            elif (not act.inv_entered and not self.live
+                  and t - act.t_start >= act.plan.catch_dwell - 1e-9):
+                raise self._never_caught(act, x, f"within {act.plan.catch_dwell:g} s")
+        return ctx
+
+    def _run_ends(self, t: float, x: NDArray, ctx: GuardContext | None) -> bool:
+        """Step 1, the run's limits (not in live mode): True when the run's ``for`` or
+        ``--until`` is reached at this sample (the run completes or is cut)."""
+        plan = self.plan
+        # the run's own end first: `--until` at or past it does not cut the run
+        if plan.duration is not None and t >= plan.duration - 1e-9:
+            self._stop(t, x, ctx, f"run for {plan.duration:g} s", True)
+            return True
+        if self.until is not None and t >= self.until - 1e-9:
+            self._stop(t, x, ctx, f"--until {self.until:g} s", False)
+            return True
+        return False
+
+    def _transitions(self, act: _Active | None, t: float, x: NDArray,
+                     ctx: GuardContext | None) -> tuple[_Active | None, float, NDArray] | None:
+        """Step 2: every transition that fires at this sample (bounded: Zeno is a fault).
+
+        Returns the atom that runs on and the sample's time and state (a located time with
+        ``continuous``), or None when the string has ended the run.
+        """
+        plan, u, t0 = self.plan, self.u, self._t0
         jumps_here = 0
         # (ctx is set whenever act is)
         while act is not None and not act.idle and ctx is not None and (reason := self._end_reason(act, t, ctx)) is not None:
@@ -426,8 +529,8 @@ class Executor:
                 t_loc = self._locate(guard, act, self.t_prev, t, u)
             if t_loc is not None and self.continuous and t_loc < t - 1e-12:
                 t = t_loc
-                x = self.backend.dense()(t + t0)  # type: ignore[attr-defined]
-                self.backend.rewind(t + t0, x)  # type: ignore[attr-defined]
+                x = self.backend.dense()(t + t0)
+                self.backend.rewind(t + t0, x)
                 self.t, self.x = t, x
             src = act.mode
             nxt = act.index + 1
@@ -441,19 +544,17 @@ class Executor:
                         self._jump(t, src, f"{act.plan.name} (holding)", why, x, t_loc)
                     else:
                         self._jump(t, src, "safe", why, x, t_loc)
-                        act = self.act = None
-                        safe = getattr(self.backend, "safe_stop", None)
-                        if safe is not None:
-                            safe()
+                        act = self._act = None
+                        self.backend.safe_stop()
                     break
                 self._close_atom(t, why)
                 if plan.duration is None:
                     self._jump(t, src, "end", why, x, t_loc)
-                    return False
+                    return None
                 raise _Fault("no-atom", f"atom '{act.plan.name}' ended at t = {t:.3f} s, before the "
                              f"run's {plan.duration:g} s, and no atom follows", mode=src, state=x)
             self._close_atom(t, why)
-            act = self.act = self._begin(nxt, t, x, u)
+            act = self._act = self._begin(nxt, t, x, u)
             ctx = GuardContext(t - act.t_start, x, u)
             self._jump(t, src, act.mode, why, x, t_loc)
             jumps_here += 1
@@ -464,6 +565,11 @@ class Executor:
             lim = act.plan.limit
             if lim is not None and t - act.t_start >= lim - 1e-9:
                 raise self._never_ended(act, x, lim)
+        return act, t, x
+
+    def _input(self, act: _Active | None, t: float, x: NDArray) -> tuple[NDArray, str, str]:
+        """Step 3: the controller's ``u``, saturated to the plan's bound (0 in the safe
+        behaviour), a phase change of the controller as a transition; ``(u, mode, atom)``."""
         if act is None:
             u = self._zero_u
             mode = atom = "safe"
@@ -483,31 +589,34 @@ class Executor:
                 v = raw[0]
                 u = np.array((lim if v > lim else -lim if v < -lim else v,))
             else:
-                u = np.clip(u_raw, -plan.u_max, plan.u_max)
+                u = np.clip(u_raw, -self.plan.u_max, self.plan.u_max)
             mode, atom = act.mode, act.plan.name
         self.u = u
         au = max(map(abs, u.tolist()))
         if au > self.max_abs_u:
             self.max_abs_u = au
-        # a rig gets its COMMAND before anything else is done with the sample
-        send = self._send
-        if send is not None:
-            send(u)
+        return u, mode, atom
+
+    def _publish(self, t: float, mode: str, atom: str, u: NDArray, x: NDArray) -> None:
+        """Step 4: the log's row and the observer's sample."""
         if self.log is not None:
             self.log.row(t, self.j, mode, atom, u, x)
         self.samples += 1
         self.observer.on_sample(t, self.j, mode, atom, x, u)
+
+    def _advance(self, t: float, u: NDArray) -> None:
+        """Step 5: the backend to the next sample (paced by the wall clock with ``realtime``);
+        its time and state become the next sample's."""
         if self.realtime:
-            lag = (self._wall0 + t + plan.dt) - time.monotonic()
+            lag = (self._wall0 + t + self.plan.dt) - time.monotonic()
             if lag > 0:
                 time.sleep(lag)
         self.t_prev = t
-        if send is not None:
-            t_dev, x = self.backend.await_sample()  # type: ignore[attr-defined]
+        if self._split:
+            t_dev, x = self.backend.await_sample()
         else:
             t_dev, x = self.backend.step(u)
-        self.t, self.x = float(t_dev) - t0, np.asarray(x, dtype=float)
-        return True
+        self.t, self.x = float(t_dev) - self._t0, np.asarray(x, dtype=float)
 
     def _never_ended(self, act: _Active, x: NDArray, lim: float) -> _Fault:
         a = act.plan
@@ -525,7 +634,7 @@ class Executor:
     def run(self) -> RunResult:
         """Run the string to its end; the backend is stopped safely whatever happens."""
         status, fault = "completed", None
-        self.t, self.x, self.act = 0.0, self.plan.x0.copy(), None
+        self.t, self.x, self._act = 0.0, self.plan.x0.copy(), None
         try:
             self.start()
             while self.sample():
@@ -542,7 +651,7 @@ class Executor:
 
     def classify(self, exc: BaseException) -> tuple[str, dict[str, Any] | None]:
         """The status and fault record for an exception that ended the run (others re-raise)."""
-        t, x, act = self.t, self.x, self.act
+        t, x, act = self.t, self.x, self._act
         if isinstance(exc, _Fault):
             extra = {k: v for k, v in exc.info.items() if k not in ("state", "guard", "mode")}
             fault = self._fault_record(exc.kind, exc.message, t, act, exc.info.get("state", x), exc.info.get("guard"),
@@ -580,7 +689,7 @@ class Executor:
             samples=self.samples,
             cut=self.cut if status == "cut" else None,
             transitions_dropped=self.transitions_dropped,
-            link=self.backend.link_stats() if hasattr(self.backend, "link_stats") else None,
+            link=self.backend.link_stats(),
         )
 
     def _close_atom(self, t: float, why: str) -> None:

@@ -57,7 +57,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser("repl", help="type choreography fragments while the plant keeps running", description=HELP,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("script", type=Path, nargs="?", help="the .chor script whose declarations to load")
-    p.add_argument("--device", metavar="URL", help="drive a rig: a serial device, socket://host:port, rfc2217://...")
+    p.add_argument("--device", metavar="URL",
+                   help="drive a rig: a serial device, socket://host:port, rfc2217://..., or the emulator in "
+                        "process, emu://PLANT?option=value&... (docs/rig.md)")
     p.add_argument("--baud", type=int, default=115200, help="serial speed for --device (default 115200)")
     p.add_argument("--offset", action="append", default=[], metavar="LINK=ANGLE",
                    help="calibration offset of a link encoder for --device: theta2=0.013 (rad) or "
@@ -86,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     # the control thread samples at up to a few hundred Hz: a short GIL switch interval keeps
     # it on time while the prompt thread checks a fragment (CPython's default is 5 ms)
     sys.setswitchinterval(0.0005)
-    if args.offset and not args.device:
+    if args.offset and args.device is None:
         print("dmdl repl: error: --offset calibrates a rig's encoders: it needs --device", file=sys.stderr)
         return EXIT_USAGE
     try:
@@ -115,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
             session.close()
             print(f"dmdl repl: error: cannot start the plant: {exc}", file=sys.stderr)
             return EXIT_USAGE
-        where = "rig " + args.device if args.device else f"simulated, {session.plan.rate_hz:g} Hz in real time"
+        where = "rig " + args.device if args.device is not None else f"simulated, {session.plan.rate_hz:g} Hz in real time"
         print(f"dmdl repl: {args.script} on {session.plant.name} ({where}); {session.initial_note}.", file=info)
         print(f"  {w.describe()}.  :help for commands, Ctrl-D to quit.", file=info, flush=True)
         shell = Shell(session)

@@ -7,7 +7,7 @@ line of stdout, flushed, so that scripts and tests can read it.
 
 from __future__ import annotations
 
-__all__ = ["add_parser", "run", "parse_start"]
+__all__ = ["add_parser", "run"]
 
 import argparse
 import signal
@@ -38,6 +38,12 @@ bytes on overrun), --stall-after stops the samples while keeping the port open, 
 
 The first line printed is the address to give the host; the emulator runs until Ctrl-C or
 SIGTERM and then exits with status 0.
+
+The same emulator also runs inside the host's own process, with no pseudo-terminal or port and on
+any OS, through the device URL emu://PLANT?option=value&... (a pyserial URL handler): its query
+parameters are this command's options, without the dashes of --: rate, link, drop, corrupt,
+fault-direction, latency, baud, buffer, watchdog, u-max, stall-after, hangup-after, seed, start,
+name.  For example  dmdl run scripts/rig_swingup.chor --device "emu://rotary_pendulum?link=thesis&rate=60"
 """
 
 EPILOG = """\
@@ -57,20 +63,10 @@ examples (the emulator in one terminal, the host in another):
   $ dmdl rig-emulator --link thesis --drop 0.01 --corrupt 0.005 --stall-after 10
 
   start elsewhere than hanging down: --start up   or   --start 0,0,0.1,0
+
+  no emulator to start, in the host's process (any OS): the options are the URL's query
+  $ dmdl run scripts/swingup.chor --device "emu://rotary_pendulum?rate=60"
 """
-
-
-def parse_start(text: str) -> str | list[float]:
-    """``--start``: an equilibrium's name (``down``) or the state's values (``0,0,3.1,0``)."""
-    parts = [p for p in text.replace(",", " ").split() if p]
-    if not parts:
-        raise ParameterError("--start: expected an equilibrium name or state values, got an empty string")
-    try:
-        return [float(p) for p in parts]
-    except ValueError:
-        if len(parts) == 1:
-            return parts[0]
-        raise ParameterError(f"--start: expected a name or numbers separated by commas, got {text!r}") from None
 
 
 def _probability(text: str) -> float:
@@ -141,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace, done: threading.Event) -> int:
-    from dmdl.io.emulator import RigEmulator
+    from dmdl.io.emulator import RigEmulator, parse_start
 
     for opt in ("stall_after", "hangup_after"):
         v = getattr(args, opt)

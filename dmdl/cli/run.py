@@ -29,6 +29,7 @@ examples:
   dmdl run scripts/turns.chor --until 5          stop after 5 s of plant time (exit 4, cut)
   dmdl run scripts/swingup.chor --realtime       pace the simulation by the wall clock
   dmdl run scripts/rig_swingup.chor --device /dev/ttyUSB0
+  dmdl run scripts/rig_swingup.chor --device "emu://rotary_pendulum?link=thesis&rate=60"   the emulated rig, in process
 
 logs: PATH.csv has a header  t,j,mode,atom,u,<states>  and one row per control sample,
 flushed as it goes; PATH.jsonl has the same rows as JSON lines with transition records.
@@ -64,7 +65,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="pace the run by the wall clock")
     p.add_argument("--continuous", action="store_true",
                    help="start each mode at its guard's located time, not at the next sample")
-    p.add_argument("--device", metavar="URL", help="drive a rig: a serial device, socket://host:port, rfc2217://...")
+    p.add_argument("--device", metavar="URL",
+                   help="drive a rig: a serial device, socket://host:port, rfc2217://..., or the emulator in "
+                        "process, emu://PLANT?option=value&... (docs/rig.md)")
     p.add_argument("--baud", type=int, default=115200, help="serial speed for --device (default 115200)")
     p.add_argument("--offset", action="append", default=[], metavar="LINK=ANGLE",
                    help="calibration offset of a link encoder for --device, subtracted from its angle: "
@@ -145,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace, json_out: Any) -> int:
+    from dmdl.automaton.backend import device_capabilities, open_backend
     from dmdl.automaton.executor import Executor, RunResult
     from dmdl.automaton.history import History, Tee
     from dmdl.checker import ScriptFileError, check_file
@@ -172,11 +176,7 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
             return EXIT_USAGE
     try:
         # a rig's command delay (one sample) is part of what the holds are verified on
-        delay = 0
-        if args.device:
-            from dmdl.io.rig import RigBackend
-
-            delay = RigBackend.input_delay_samples
+        delay = device_capabilities(args.device).input_delay_samples
         result = check_file(args.script, delay_samples=delay)
     except ScriptFileError as exc:
         print(f"dmdl run: error: {exc}", file=sys.stderr)
@@ -190,28 +190,24 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
         print(f"dmdl run: error: {args.script} has no `run` line: nothing to run", file=sys.stderr)
         return EXIT_USAGE
     plant = plan.plant
-    if args.offset and not args.device:
+    if args.offset and args.device is None:
         print("dmdl run: error: --offset calibrates a rig's encoders: it needs --device", file=sys.stderr)
         return EXIT_USAGE
+    backend = None
     try:
-        if args.device:
-            from dmdl.io.rig import RigBackend, parse_offsets
-
-            backend: Any = RigBackend(args.device, plant, baud=args.baud, rate_hz=plan.rate_hz,
-                                      u_max=float(plan.u_max[0]), offsets=parse_offsets(args.offset, plant))
-            backend.open()
-        else:
-            backend = SimBackend(plant, plan.rate_hz, u_max=plan.u_max, noise=args.noise, seed=args.seed)
+        backend = open_backend(args.device, plan, baud=args.baud, offsets=args.offset, noise=args.noise,
+                               seed=args.seed)
         log = open_log(args.log, list(plant.state_names), list(plant.input_names), force=args.force,
                        **({"max_bytes": args.log_limit} if args.log_limit else {}))
     except DmdlError as exc:
         print(f"dmdl run: error: {exc}", file=sys.stderr)
-        if args.device and "backend" in locals():
-            backend.stop()
+        if backend is not None:
+            backend.stop()  # a rig opened, then the log failed: DISARM (nothing was armed) and close
         return EXIT_USAGE
+    caps = backend.capabilities
     stream = sys.stderr if args.json else sys.stdout
     display = make_observer(stream, list(plant.state_names), plan.nominal_duration(), plan.u_max,
-                            link=getattr(backend, "link_stats", None) if args.device else None)
+                            link=backend.link_stats if caps.link else None)
     history = History() if plot_file is not None else None
     observer = Tee(display, history) if history else display
     # SIGTERM stops safely too, like Ctrl-C
@@ -226,7 +222,7 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
         if close:
             close(res)  # the live display's last frame is the run's end (None: it did not end)
     assert res is not None
-    if not args.device:
+    if isinstance(backend, SimBackend):
         # which integrator simulated the run: "native" (compiled) or "python" (no C build, DMDL_NATIVE=0)
         res.extra["integrator"] = backend.integrator_kind
     if log is not None:

@@ -5,7 +5,10 @@ handshake and checks the rig against the script's plant; ``start()`` arms the mo
 returns the first measured state; each ``step(u)`` sends one COMMAND and returns the state of
 the next SAMPLE, so the control loop runs on the device's clock as on the thesis's rigs
 (Sections 3.1 and 3.2: the host computes ``u`` from the last measurement and the board applies
-it until the next one).  ``stop()`` disarms, whatever happened before.
+it until the next one).  ``stop()`` disarms, whatever happened before.  It implements
+:class:`~dmdl.automaton.backend.Backend`: its :attr:`RigBackend.capabilities` say it runs on
+the board's clock, sends each COMMAND before the executor logs, cannot locate a guard between
+samples, has link statistics, and is verified with one sample of command delay.
 
 The state vector is the plant's, ``(theta1, theta1_dot, theta2, theta2_dot[, theta3,
 theta3_dot])``: the board measures the motor angle and velocity itself; the link angles come
@@ -20,12 +23,13 @@ __all__ = ["RigBackend", "parse_offsets", "plant_links"]
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from dmdl.automaton.backend import Backend, Capabilities, CapabilityError
 from dmdl.errors import DmdlError, LinkError, ParameterError, PlantFault, ShapeError, UnknownNameError
 from dmdl.errors import positive as _positive
 from dmdl.io.protocol import (
@@ -149,12 +153,13 @@ def _f32_floor(x: float) -> float:
     return f
 
 
-class RigBackend:
+class RigBackend(Backend):
     """A rotary pendulum rig on a serial link, speaking the rig protocol v1.
 
     Parameters
     ----------
-    url : the link: a device path, ``socket://host:port``, ``rfc2217://...`` or ``loop://``.
+    url : the link: a device path, ``socket://host:port``, ``rfc2217://...``, ``loop://``, the
+        in-process emulator ``emu://PLANT?...``, or another URL pyserial has a handler for.
     plant : the script's plant (rotary_pendulum or rotary_double_pendulum); fixes the number
         of link channels the rig must have.
     baud : the serial speed (115200 by default; 19200 carries 50 samples/s).
@@ -175,10 +180,12 @@ class RigBackend:
     last_sample : the last SAMPLE.
     """
 
-    #: the holds are verified with one sample of command delay: the device applies a COMMAND
+    #: on the board's clock, COMMAND sent before the executor logs, no dense output, a link.
+    #: The holds are verified with one sample of command delay: the device applies a COMMAND
     #: a fraction of a millisecond after its SAMPLE, but a link's latency (the thesis's radio:
     #: 10 ms at 50 Hz) can take up to a period, and one sample bounds it (`dmdl check --delay 1`)
-    input_delay_samples = 1
+    CAPABILITIES = Capabilities(kind="rig", can_locate=False, realtime=True, split_step=True,
+                                input_delay_samples=1, link=True)
 
     def __init__(
         self,
@@ -308,9 +315,17 @@ class RigBackend:
             raise
         raise AssertionError("unreachable")  # pragma: no cover
 
+    @property
+    def capabilities(self) -> Capabilities:
+        """:attr:`CAPABILITIES`: what a rig can do."""
+        return self.CAPABILITIES
+
     def send_command(self, u: ArrayLike | float) -> None:
         """The first half of :meth:`step`: one COMMAND with ``u`` saturated to ``u_max``, sent
-        at once (the executor logs after sending, so a slow disk cannot delay the COMMAND)."""
+        at once (the executor logs after sending, so a slow disk cannot delay the COMMAND).
+        After :meth:`safe_stop` nothing is sent (the disarmed board would ignore it)."""
+        if self.safe_stopped and not self._running:
+            return
         if not self._running or self._transport is None:
             raise PlantFault("rig: step() before start() (or after a stop or a fault): no COMMAND sent")
         try:
@@ -336,7 +351,10 @@ class RigBackend:
             self._fail(f"link lost ({e})", e)
 
     def await_sample(self) -> tuple[float, NDArray[np.float64]]:
-        """The second half of :meth:`step`: wait for the next SAMPLE (host watchdog included)."""
+        """The second half of :meth:`step`: wait for the next SAMPLE (host watchdog included).
+        After :meth:`safe_stop`, the next SAMPLE of the disarmed rig (:meth:`watch`)."""
+        if self.safe_stopped and not self._running:
+            return self.watch()
         if not self._running or self._transport is None:
             raise PlantFault("rig: await_sample() before start() (or after a stop or a fault)")
         try:
@@ -347,7 +365,8 @@ class RigBackend:
 
     def step(self, u: ArrayLike | float) -> tuple[float, NDArray[np.float64]]:
         """Send one COMMAND with ``u`` saturated to ``u_max``, then wait for the next SAMPLE;
-        return its device time (s) and the state vector.
+        return its device time (s) and the state vector.  After :meth:`safe_stop`, no COMMAND:
+        the next SAMPLE of the disarmed rig.
 
         Raises
         ------
@@ -365,6 +384,7 @@ class RigBackend:
         """
         tr = self._transport
         self._running = False
+        self.safe_stopped = False  # closed: nothing to watch or re-arm
         if tr is None or self._stopped:
             return
         self._stopped = True
@@ -497,6 +517,21 @@ class RigBackend:
             raise
         raise AssertionError("unreachable")  # pragma: no cover
 
+    def resume(self) -> tuple[float, NDArray[np.float64]] | None:
+        """Leave a :meth:`safe_stop`: :meth:`rearm`, and its first armed sample; None (nothing
+        done) when the rig is not safe-stopped."""
+        if not self.safe_stopped:
+            return None
+        return self.rearm()
+
+    def dense(self) -> Callable[[float], NDArray[np.float64]]:
+        """Not on a rig: it measures at its samples only (``capabilities.can_locate`` is False)."""
+        raise CapabilityError("a rig cannot locate a guard between samples: it has no dense output")
+
+    def rewind(self, t: float, x: NDArray[np.float64]) -> None:
+        """Not on a rig: a physical plant cannot be restarted (``capabilities.can_locate`` is False)."""
+        raise CapabilityError("a rig cannot be rewound to a located time")
+
     def __enter__(self) -> RigBackend:
         return self
 
@@ -602,9 +637,10 @@ class RigBackend:
                 f"it has {info.channels} link channel(s), the plant {self.plant.name!r} needs {self.channels} ({links})"
             )
         if abs(info.sample_rate_hz - self.rate_hz) > 1e-9 * self.rate_hz:
+            emulator = (f"the URL `rate={self.rate_hz:g}`" if self.url.lower().startswith("emu://")
+                        else f"the emulator `dmdl rig-emulator --rate {self.rate_hz:g}`")
             problems.append(f"it samples at {info.sample_rate_hz} Hz, the script runs at {self.rate_hz:g} Hz "
-                            f"(give the script `rate {info.sample_rate_hz} Hz`, or the emulator "
-                            f"`dmdl rig-emulator --rate {self.rate_hz:g}`)")
+                            f"(give the script `rate {info.sample_rate_hz} Hz`, or {emulator})")
         # INFO's u_max is an f32: allow its rounding, never more.
         if not self.u_max <= float(info.u_max) * (1.0 + 2.0**-23):
             problems.append(f"the script's u_max {self.u_max:g} exceeds the rig's u_max {info.u_max:g}")

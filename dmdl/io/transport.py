@@ -1,19 +1,30 @@
 """Byte transports for the rig protocol v1, over pyserial's URL handlers.
 
-:func:`open_transport` accepts what a rig needs of ``serial.serial_for_url``: a device path
-(``/dev/ttyACM0``, ``COM3``), ``loop://`` (a loopback, for tests), ``socket://host:port``
-(a raw TCP byte stream: dmdl's emulator or a serial-to-network bridge) and
-``rfc2217://host:port`` (a Telnet COM-port server).  pyserial's other handlers are refused:
-``spy://`` writes a trace to any file named in the URL, ``hwgrep://`` opens whichever port first
-matches a pattern (possibly another board), ``alt://`` picks an implementation class by name.  The :class:`Transport` it returns sends messages with the
-host-to-device sequence number and reads decoded messages with a timeout; every error of the
-port becomes a :class:`~dmdl.errors.LinkError` saying what happened.
+:func:`open_transport` opens what ``serial.serial_for_url`` opens: a device path
+(``/dev/ttyACM0``, ``COM3``) or a URL whose scheme pyserial finds a handler for in
+``serial.protocol_handler_packages``: ``loop://`` (a loopback, for tests), ``socket://host:port``
+(a raw TCP byte stream: dmdl's emulator or a serial-to-network bridge), ``rfc2217://host:port``
+(a Telnet COM-port server), and dmdl's own ``emu://PLANT?...`` (the rig emulator in process,
+:mod:`dmdl.io.protocol_emu`; this module registers the package ``dmdl.io`` with pyserial).
+Four of pyserial's handlers are refused, as no rig link: ``spy://`` writes a trace to any file
+named in the URL, ``hwgrep://`` opens whichever port first matches a pattern (possibly another
+board), ``alt://`` picks an implementation class by name, ``cp2110://`` needs a HID library.
+
+pyserial's errors become dmdl's :class:`~dmdl.errors.LinkError`, with a hint: a scheme no handler
+knows (with the schemes that are known), a malformed URL, a port that cannot be opened.  The
+:class:`Transport` it returns sends messages with the host-to-device sequence number and reads
+decoded messages with a timeout; every error of the port becomes a ``LinkError`` saying what
+happened.
 """
 
 from __future__ import annotations
 
-__all__ = ["Transport", "Received", "open_transport", "URL_FORMATS", "DEFAULT_POLL", "STALE_GAP"]
+__all__ = ["Transport", "Received", "open_transport", "url_schemes", "URL_FORMATS", "DEFAULT_POLL", "STALE_GAP",
+           "HANDLER_PACKAGE"]
 
+import importlib
+import pkgutil
+import re
 import threading
 import time
 from collections import deque
@@ -22,7 +33,7 @@ from typing import Any
 
 import serial
 
-from dmdl.errors import LinkError, ParameterError
+from dmdl.errors import DmdlError, LinkError, ParameterError, did_you_mean
 from dmdl.io.framing import FrameDecoder
 from dmdl.io.protocol import Message, ProtocolError, SeqCounter, decode, encode, seq_gap
 
@@ -31,7 +42,15 @@ URL_FORMATS = (
     "loop:// (loopback)",
     "socket://host:port (raw TCP)",
     "rfc2217://host:port (Telnet COM port)",
+    "emu://PLANT?option=value&... (the rig emulator, in process)",
 )
+
+HANDLER_PACKAGE = "dmdl.io"
+"""The package pyserial searches for dmdl's URL handlers (``protocol_emu``: ``emu://``)."""
+
+# pyserial looks a URL's scheme up in these packages, in order; its own come first
+if HANDLER_PACKAGE not in serial.protocol_handler_packages:
+    serial.protocol_handler_packages.append(HANDLER_PACKAGE)
 
 DEFAULT_POLL = 0.005
 """Seconds one blocking read of the port waits at most; :meth:`Transport.recv` loops on it."""
@@ -41,7 +60,6 @@ STALE_GAP = 0x8000
 behind it, i.e. a duplicated or reordered frame: more than 32,767 frames lost in a row would
 have tripped the host watchdog long before."""
 
-_SCHEMES = ("loop", "socket", "rfc2217")
 _REFUSED = {
     "spy": "it writes a trace of the link to the file its URL names",
     "hwgrep": "it opens whichever port first matches a pattern, possibly another board",
@@ -230,16 +248,47 @@ class Transport:
         self.close()
 
 
+def url_schemes() -> list[str]:
+    """The URL schemes pyserial has a handler for (its ``protocol_handler_packages``), but those
+    :func:`open_transport` refuses: what a rig's URL may start with."""
+    found: set[str] = set()
+    for package in serial.protocol_handler_packages:
+        try:
+            path = importlib.import_module(package).__path__
+        except (ImportError, AttributeError):
+            continue
+        found.update(name[len("protocol_"):] for _, name, _ in pkgutil.iter_modules(path) if name.startswith("protocol_"))
+    return sorted(found - set(_REFUSED))
+
+
+_NOT_KNOWN = re.compile(r"protocol '(.*)' not known")
+
+
+def _open_hint(scheme: str) -> str:
+    """What to check when a port of this kind does not open."""
+    if not scheme:
+        return ("check the device path, that the board is plugged in, and (on Linux) that you may open it: "
+                "the dialout group")
+    if scheme == "socket":
+        return "expected socket://HOST:PORT, a numeric port with something listening there (dmdl rig-emulator --tcp PORT)"
+    if scheme == "rfc2217":
+        return "expected rfc2217://HOST:PORT of a Telnet COM-port server"
+    return f"see the {scheme}:// handler's URL format"
+
+
 def open_transport(url: str, baud: int = 115200, timeout: float = DEFAULT_POLL) -> Transport:
     """Open ``url`` (see :data:`URL_FORMATS`) at ``baud`` (8N1) and wrap it in a :class:`Transport`.
 
-    ``timeout`` is the longest one blocking read waits (the granularity of
-    :meth:`Transport.recv`); it does not limit how long ``recv`` may wait.
+    The URL's scheme is looked up by pyserial itself (``serial.serial_for_url``), so any handler
+    registered in ``serial.protocol_handler_packages`` works, dmdl's ``emu://`` among them; a
+    few are refused (module docstring).  ``timeout`` is the longest one blocking read waits (the
+    granularity of :meth:`Transport.recv`); it does not limit how long ``recv`` may wait.
 
     Raises
     ------
     LinkError
-        For an unknown URL scheme (naming the formats expected) or a port that cannot be opened.
+        For a scheme no handler knows or one refused (naming the formats expected), a malformed
+        URL, or a port that cannot be opened; a handler's own dmdl error (``emu://``'s) as it is.
     ParameterError
         For a baud rate or timeout that is not positive.
     """
@@ -250,20 +299,33 @@ def open_transport(url: str, baud: int = 115200, timeout: float = DEFAULT_POLL) 
     if not (isinstance(timeout, (int, float)) and timeout > 0):
         raise ParameterError(f"transport timeout: expected a positive number of seconds, got {timeout!r}")
     scheme, sep, _ = url.partition("://")
-    if sep and scheme.lower() in _REFUSED:
+    scheme = scheme.lower() if sep else ""
+    if scheme in _REFUSED:
         raise LinkError(
-            f"rig URL {url!r}: pyserial's {scheme.lower()}:// is refused ({_REFUSED[scheme.lower()]}); "
+            f"rig URL {url!r}: pyserial's {scheme}:// is refused ({_REFUSED[scheme]}); "
             f"expected {'; '.join(URL_FORMATS)}"
         )
-    if sep and scheme.lower() not in _SCHEMES:
-        raise LinkError(f"rig URL {url!r}: unknown scheme {scheme!r}; expected {'; '.join(URL_FORMATS)}")
     if any(ord(c) < 32 or ord(c) == 127 for c in url):
         raise LinkError(f"rig URL {url!r}: control characters are not part of a device path or URL")
     try:
         port = serial.serial_for_url(url, baudrate=baud, timeout=timeout, write_timeout=1.0)
+    except DmdlError:
+        raise  # a dmdl handler's own error (emu://): it already says what is wrong
     except ValueError as e:
-        # pyserial: "invalid URL, protocol 'x' not known" or a malformed host:port
-        raise LinkError(f"rig URL {url!r}: {e}; expected {'; '.join(URL_FORMATS)}") from e
+        m = _NOT_KNOWN.search(str(e))
+        if m is None:  # a malformed URL or setting, in pyserial's words
+            raise LinkError(f"rig URL {url!r} is not valid: {e}; expected {'; '.join(URL_FORMATS)}") from e
+        known = url_schemes()
+        hint = did_you_mean(m.group(1), known)
+        raise LinkError(
+            f"rig URL {url!r}: unknown scheme {m.group(1)!r}{f' (did you mean {hint!r}?)' if hint else ''}: "
+            f"no pyserial URL handler has it (known: {', '.join(s + '://' for s in known)}); "
+            f"expected {'; '.join(URL_FORMATS)}"
+        ) from e
+    except (KeyError, TypeError) as e:
+        # pyserial 3.5's loop:// and socket:// handlers fail this way on an unknown URL option
+        raise LinkError(f"rig URL {url!r} is not valid: pyserial's {scheme}:// handler cannot read it "
+                        f"({type(e).__name__}: {e}); expected {'; '.join(URL_FORMATS)}") from e
     except (serial.SerialException, OSError) as e:
-        raise LinkError(f"cannot open rig link {url!r}: {e}") from e
+        raise LinkError(f"cannot open rig link {url!r}: {e} ({_open_hint(scheme)})") from e
     return Transport(port, url)

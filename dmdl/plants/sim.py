@@ -1,10 +1,12 @@
 """The simulated plant backend: the embedded model a newcomer runs without hardware.
 
-It has the interface every backend has (:class:`Backend`): ``start`` returns the first
-measured sample, ``step(u)`` applies ``u`` for one sample period and returns the next sample,
-``stop`` brings the plant to its safe behaviour.  Between samples the model is integrated
-with error control (:class:`~dmdl.plants.integrate.SampleIntegrator`); the steps of the last
-interval are kept so that the executor can locate a guard's crossing in continuous time.
+It implements the interface every backend has (:class:`~dmdl.automaton.backend.Backend`):
+``start`` returns the first measured sample, ``step(u)`` applies ``u`` for one sample period and
+returns the next sample, ``safe_stop`` and ``stop`` give the plant its safe behaviour (u = 0).
+Between samples the model is integrated with error control
+(:class:`~dmdl.plants.integrate.SampleIntegrator`); the steps of the last interval are kept so
+that the executor can locate a guard's crossing in continuous time (``dense``, ``rewind``: its
+:class:`~dmdl.automaton.backend.Capabilities` say ``can_locate``).
 
 When the compiled core is built and the plant has a C model, a whole sample (saturation,
 integration, the finiteness and divergence checks) is one call into
@@ -14,15 +16,18 @@ the pure-Python path.  Both give the same states to rounding and the same faults
 
 from __future__ import annotations
 
+# Backend is the interface (dmdl.automaton.backend), re-exported where it used to live
 __all__ = ["Backend", "SimBackend"]
 
 import os
 from collections.abc import Callable
-from typing import Literal
+from dataclasses import replace
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from dmdl.automaton.backend import Backend, Capabilities, CapabilityError
 from dmdl.errors import PlantFault
 from dmdl.plants.base import Plant
 from dmdl.plants.integrate import (
@@ -44,30 +49,6 @@ def _diverged(divergence: float, t1: float) -> PlantFault:
     return PlantFault(f"the simulated state diverged (|x| > {divergence:g}) at t = {t1:.4f} s")
 
 
-class Backend:
-    """What the executor drives: a plant sampled at ``rate_hz`` with input held between samples."""
-
-    plant: Plant
-    rate_hz: float
-    #: True when the backend can locate guard crossings between samples (simulation)
-    can_locate: bool = False
-    #: samples between a measurement and the command computed from it taking effect, as the
-    #: checker verifies the holds (`dmdl check --delay`): 0 in simulation
-    input_delay_samples: int = 0
-
-    def start(self, x0: NDArray) -> tuple[float, NDArray]:  # pragma: no cover - interface
-        raise NotImplementedError
-
-    def step(self, u: NDArray) -> tuple[float, NDArray]:  # pragma: no cover - interface
-        raise NotImplementedError
-
-    def stop(self) -> None:  # pragma: no cover - interface
-        raise NotImplementedError
-
-    def link_stats(self) -> dict | None:
-        return None
-
-
 class SimBackend(Backend):
     """Simulate ``plant`` at ``rate_hz``; inputs are saturated to ``u_max`` before integration.
 
@@ -84,7 +65,12 @@ class SimBackend(Backend):
         Python integrator; True requires the compiled one (ValueError if unavailable)
     """
 
-    can_locate = True
+    #: what the simulation can do: locate guards between samples, no link, no command delay
+    CAPABILITIES = Capabilities(kind="simulated", can_locate=True, realtime=False, split_step=False,
+                                input_delay_samples=0, link=False)
+    #: the dense output of the last interval is kept (:meth:`dense`, :meth:`rewind`); a subclass
+    #: that integrates otherwise sets it False, and its :attr:`capabilities` follow
+    can_locate: bool = True
     #: which integrator runs the samples: "native" (compiled) or "python"
     integrator_kind: Literal["native", "python"]
     integrator: SampleIntegrator | NativeIntegrator
@@ -133,7 +119,17 @@ class SimBackend(Backend):
         self.t = 0.0
         self.x = np.zeros(plant.n_states)
         self._u_last = np.zeros(plant.n_inputs)
+        self._u_sent: NDArray = np.zeros(plant.n_inputs)  # send_command's u, for await_sample
+        self._zero_u = np.zeros(plant.n_inputs)
         self.stopped = False
+        #: True between :meth:`safe_stop` and :meth:`resume`: every step applies u = 0
+        self.safe_stopped = False
+
+    @property
+    def capabilities(self) -> Capabilities:
+        """:attr:`CAPABILITIES`, with ``can_locate`` as this backend's :attr:`can_locate`."""
+        caps = self.CAPABILITIES
+        return caps if caps.can_locate == self.can_locate else replace(caps, can_locate=bool(self.can_locate))
 
     # the bounds live in the compiled integrator too: keep it in step when they are reassigned
     @property
@@ -166,11 +162,43 @@ class SimBackend(Backend):
         return self.x.copy()
 
     def start(self, x0: NDArray) -> tuple[float, NDArray]:
+        """Start the plant at ``x0`` at time 0; the first measured sample."""
         self.t, self.x = 0.0, np.array(x0, dtype=float)
         self.stopped = False
+        self.safe_stopped = False
         return self.t, self._measure()
 
+    def send_command(self, u: ArrayLike) -> None:
+        """The first half of :meth:`step`: remember ``u`` for :meth:`await_sample`."""
+        self._u_sent = np.asarray(u, dtype=float)
+
+    def await_sample(self) -> tuple[float, NDArray]:
+        """The second half of :meth:`step`: integrate the sample period under the ``u`` sent."""
+        return self.step(self._u_sent)
+
+    def safe_stop(self) -> None:
+        """The simulated plant's safe behaviour: u = 0 on every step until :meth:`resume`."""
+        self.safe_stopped = True
+
+    def resume(self) -> tuple[float, NDArray] | None:
+        """Inputs act again from the next step; no new measurement (None)."""
+        self.safe_stopped = False
+        return None
+
+    def link_stats(self) -> dict[str, Any] | None:
+        """None: a simulation has no link."""
+        return None
+
+    def perturb(self, dx: ArrayLike) -> tuple[float, NDArray]:
+        """Kick the plant's state by ``dx`` now (the REPL's demonstrations of a fault); returns
+        the time and the new (exact, not measured) state."""
+        self.x = self.x + np.asarray(dx, dtype=float)
+        return self.t, self.x.copy()
+
     def step(self, u: NDArray) -> tuple[float, NDArray]:
+        """Hold ``u`` (saturated to :attr:`u_max`) for one sample period; the next measured sample."""
+        if self.safe_stopped:
+            u = self._zero_u
         sample = self._sample
         if sample is not None:
             # the compiled path: clip, integrate, check, all in one call
@@ -230,14 +258,18 @@ class SimBackend(Backend):
 
     def dense(self) -> Callable[[float], NDArray]:
         """The continuous state over the last sample interval."""
+        if not self.can_locate:
+            raise CapabilityError(f"{type(self).__name__} keeps no dense output (can_locate is False)")
         if self._sample is not None:
             return self.integrator.dense(self.integrator.last_u)  # type: ignore[union-attr]
         return self.integrator.dense(self._u_last)
 
     def rewind(self, t: float, x: NDArray) -> None:
         """Restart the plant at ``(t, x)`` (``--continuous``: a mode starting at a located time)."""
+        if not self.can_locate:
+            raise CapabilityError(f"{type(self).__name__} cannot rewind (can_locate is False)")
         self.t, self.x = float(t), np.array(x, dtype=float)
 
     def stop(self) -> None:
-        # the simulated plant's safe behaviour is u = 0; nothing is left running
+        """The end: the simulated plant's safe behaviour is u = 0; nothing is left running."""
         self.stopped = True

@@ -21,6 +21,11 @@ The plant is never left uncontrolled: between fragments the last hold keeps runn
 executor's idle hold), a string that ends without a hold hands the plant to its safe behaviour
 (u = 0 in simulation, DISARM on a rig: :meth:`dmdl.io.rig.RigBackend.safe_stop`), and so does a
 fault, a ``:stop`` or Ctrl-C.
+
+The session drives the executor through its live API only (:attr:`~dmdl.automaton.executor.Executor.active`,
+``queued``, ``append``, ``halt``, ``make_safe``, ``resync``, ``attach_log``) and the backend
+through :class:`~dmdl.automaton.backend.Backend` and its capabilities; the backend comes from
+:func:`~dmdl.automaton.backend.open_backend`, as for ``dmdl run``.
 """
 
 from __future__ import annotations
@@ -41,14 +46,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dmdl.automaton.executor import Executor, Observer
+from dmdl.automaton.backend import Backend, open_backend
+from dmdl.automaton.executor import ActiveAtom, Executor, Observer
 from dmdl.automaton.history import History, Tee
 from dmdl.automaton.plan import AtomPlan, Plan
 from dmdl.checker.fragment import Declarations, check_fragment, is_declaration
 from dmdl.errors import DmdlError, PlantFault, plural
 from dmdl.io.log import RunLog, open_log
 from dmdl.parser import ast
-from dmdl.plants.sim import Backend, SimBackend
+from dmdl.plants.sim import SimBackend
 
 #: a plant at rest within this distance of a point (``|plant.difference(x, p)|``) is at it
 #: (the checker's own tolerance for matching a start state to a point)
@@ -223,34 +229,6 @@ class _Events(Observer):
         self.emit(SessionEvent(kind, t, text, dict(record)))
 
 
-class _RigDriver(Backend):
-    """A rig as the live executor sees it: while safe-stopped, a step reads the disarmed rig."""
-
-    can_locate = False
-
-    def __init__(self, rig: Any) -> None:
-        self.rig = rig
-        self.plant = rig.plant
-        self.rate_hz = rig.rate_hz
-
-    def start(self, x0: NDArray) -> tuple[float, NDArray]:
-        return self.rig.start(x0)
-
-    def step(self, u: NDArray) -> tuple[float, NDArray]:
-        if self.rig.safe_stopped and not self.rig.running:
-            return self.rig.watch()  # u is 0 here: the executor is in its safe mode
-        return self.rig.step(u)
-
-    def safe_stop(self) -> None:
-        self.rig.safe_stop()
-
-    def stop(self) -> None:
-        self.rig.stop()
-
-    def link_stats(self) -> dict[str, Any]:
-        return self.rig.link_stats()
-
-
 @dataclass
 class _Fragment:
     first: int  # index of its first atom in the executor's string
@@ -285,14 +263,14 @@ class LiveSession:
         text (parsed as ``filename``); the ``run`` line is dropped.
     plan : the initial plan from the checker: plant, rate, bound, start state and the atoms to
         run first (the initial hold, or none: the plant starts in its safe behaviour).
-    backend : a :class:`~dmdl.plants.sim.SimBackend` or a :class:`~dmdl.io.rig.RigBackend`
-        (opened).
+    backend : a :class:`~dmdl.automaton.backend.Backend` (from
+        :func:`~dmdl.automaton.backend.open_backend`: the simulated plant, or a rig opened).
     realtime : pace the simulation by the wall clock (the REPL always does; tests of the
         session itself may run faster than real time).
     on_event : called (on the control thread, keep it quick) for every :class:`SessionEvent`.
     """
 
-    def __init__(self, base: str | Declarations, plan: Plan, backend: Any, *, filename: str = "<script>",
+    def __init__(self, base: str | Declarations, plan: Plan, backend: Backend, *, filename: str = "<script>",
                  realtime: bool = True, on_event: Callable[[SessionEvent], None] | None = None,
                  initial_note: str = "") -> None:
         #: the script's declarations and those typed since (each fragment is checked against them)
@@ -300,11 +278,11 @@ class LiveSession:
         self.filename = self.base.filename
         self.plan = plan
         self.plant = plan.plant
-        self.is_rig = hasattr(backend, "safe_stop") and hasattr(backend, "rearm")
+        caps = backend.capabilities
+        self.is_rig = caps.kind == "rig"
         self.backend = backend
-        self.driver: Any = _RigDriver(backend) if self.is_rig else backend
         self.safe_kind = "DISARM" if self.is_rig else "u = 0"
-        self.realtime = realtime and not self.is_rig  # a rig is paced by its own clock
+        self.realtime = realtime and not caps.realtime  # a rig is paced by its own clock
         self.initial_note = initial_note
         self.points: dict[str, NDArray] = dict(plan.points)
         self.atoms, self.point_names = script_index(self.base.script)
@@ -313,7 +291,7 @@ class LiveSession:
         self.events: list[SessionEvent] = []
         self._on_event = on_event
         self._events_lock = threading.Lock()
-        self.ex = Executor(plan, self.driver, observer=Tee(self.history, _Events(self._emit, self.safe_kind)),
+        self.ex = Executor(plan, backend, observer=Tee(self.history, _Events(self._emit, self.safe_kind)),
                            live=True)
         self._requests: queue.Queue[tuple[Callable[[], Any], cf.Future]] = queue.Queue()
         self._halt = threading.Event()
@@ -334,11 +312,9 @@ class LiveSession:
     def start(self) -> Where:
         """Start the plant (first sample, the initial hold or the safe behaviour) and the loop."""
         self.ex.start()
-        if self.ex.act is None:
+        if self.ex.active is None:
             # no hold at the start point: the plant starts in its safe behaviour
-            safe = getattr(self.driver, "safe_stop", None)
-            if safe is not None:
-                safe()
+            self.ex.make_safe("no hold at the start point")
         self._wall0 = time.monotonic()
         self._publish()
         self._thread = threading.Thread(target=self._loop, name="dmdl-control", daemon=True)
@@ -358,14 +334,17 @@ class LiveSession:
         self._halt.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
-        self.driver.stop()  # a rig: DISARM (again) and close the port
+        self.backend.stop()  # a rig: DISARM (again) and close the port
         if self.log is not None:
             self.log.close()
             self.log = None
         self._closed = True
         self._publish(status="closed")
         if self.is_rig:
-            acked = bool(getattr(self.backend, "disarm_acked", False))
+            try:
+                acked = bool((self.backend.link_stats() or {}).get("disarm_acked"))
+            except Exception:  # noqa: BLE001 - statistics of a closed link are not worth a crash
+                acked = False
             what = "DISARM sent to the rig" + (" (acknowledged)" if acked else " (no ACK)")
         else:
             what = "u = 0 on the simulated plant"
@@ -389,7 +368,7 @@ class LiveSession:
         if self.realtime:
             d["timing"] = {"rate_hz": self.plan.rate_hz, "late_samples": self.late_samples,
                            "max_late_ms": self.max_late_s * 1e3, "resyncs": self.resyncs}
-        if self.is_rig:
+        if self.backend.capabilities.link:
             try:
                 d["link"] = self.backend.link_stats()
             except Exception:  # noqa: BLE001 - statistics of a closed link are not worth a crash
@@ -496,9 +475,8 @@ class LiveSession:
                                                  force=force)
 
         def swap() -> RunLog | None:
-            old, self.log = self.log, new
-            self.ex.log = new
-            return old
+            self.log = new
+            return self.ex.attach_log(new)
 
         old = self._call(swap)
         if old is not None:
@@ -529,12 +507,12 @@ class LiveSession:
 
     def perturb(self, dx: NDArray) -> None:
         """Kick the simulated plant's state by ``dx`` (tests and demonstrations of a fault)."""
-        if not isinstance(self.backend, SimBackend):
+        sim = self.backend
+        if not isinstance(sim, SimBackend):
             raise SessionError("only a simulated plant can be kicked")
 
         def kick() -> None:
-            self.backend.x = self.backend.x + np.asarray(dx, dtype=float)
-            self.ex.x = self.backend.x.copy()
+            self.ex.resync(*sim.perturb(dx))
 
         self._call(kick)
 
@@ -607,20 +585,18 @@ class LiveSession:
         if now.point != at:
             raise SessionError(f"the plant moved on while the fragment was checked: the next fragment now "
                                f"starts at {now.point} ({now.describe()}); enter it again")
-        if ex.act is None and self.is_rig and getattr(self.backend, "safe_stopped", False):
-            ex.resync(*self.backend.rearm())
         how = "queued" if now.status == "running" else "running"
-        first = len(ex.plan.atoms)
-        ex.append(atoms)
+        first = ex.append(atoms)  # from the safe behaviour the backend resumes (a rig re-arms)
         frag = _Fragment(first, first + len(atoms) - 1, text, duration)
-        if ex.act is not None and ex.act.index == first:
+        act = ex.active
+        if act is not None and act.index == first:
             frag.t_start = ex.t
         self._fragments.append(frag)
         return how
 
     def _fragment_deadline(self) -> None:
         """``run ... for T`` on a fragment: its time is its own (the executor's is the session's)."""
-        ex, act = self.ex, self.ex.act
+        ex, act = self.ex, self.ex.active
         if act is None or act.idle:
             self._fragments.clear()
             return
@@ -636,7 +612,7 @@ class LiveSession:
     def _cut(self, why: str) -> None:
         """End the running atom now; drop what is queued after it; a hold keeps holding."""
         ex = self.ex
-        assert ex.act is not None
+        assert ex.active is not None
         self._fragments.clear()
         dropped = ex.halt(why)
         if dropped:
@@ -645,10 +621,10 @@ class LiveSession:
     def _make_safe(self, why: str) -> None:
         """The plant's safe behaviour now: no atom, nothing queued; u = 0 or DISARM."""
         self._fragments.clear()
-        self.ex.make_safe(why)  # calls the driver's safe_stop (DISARM on a rig)
+        self.ex.make_safe(why)  # the backend's safe_stop (DISARM on a rig)
 
     def _fault(self, exc: BaseException) -> None:
-        ex, act = self.ex, self.ex.act
+        ex, act = self.ex, self.ex.active
         t, x = ex.t, ex.x
         try:
             _status, fault = ex.classify(exc)
@@ -670,7 +646,7 @@ class LiveSession:
     # -- snapshots ---------------------------------------------------------------------------
 
     def _snapshot(self, status: str | None = None) -> _Snap:
-        ex, act = self.ex, self.ex.act
+        ex, act = self.ex, self.ex.active
         queued: tuple[str, ...] = ()
         if status is None:
             status = "lost" if self._lost is not None else ("safe" if act is None else
@@ -679,13 +655,13 @@ class LiveSession:
             mode, atom, src, tgt, end = "safe", None, None, None, None
         else:
             mode, atom, src, tgt = act.mode, act.plan.name, act.plan.source, act.plan.target
-            rest = ex.plan.atoms[act.index + 1:] if not act.idle else []
+            rest = ex.queued
             queued = tuple(a.name for a in rest)
             end = (rest[-1].target if rest else tgt) or None
         return _Snap(float(ex.t), np.array(ex.x, dtype=float), np.array(ex.u, dtype=float), ex.j, status,
                      mode, atom, src or None, tgt or None, end, queued, ex.samples)
 
-    def _holding(self, act: Any) -> bool:
+    def _holding(self, act: ActiveAtom) -> bool:
         """The plant is held between fragments: the executor's idle hold, or an open-ended hold
         (no duration, no guard) that ends the string and has no fragment time limit."""
         if act.idle:
@@ -693,7 +669,7 @@ class LiveSession:
         a = act.plan
         if a.kind != "hold" or a.duration is not None or a.make_until is not None:
             return False
-        if len(self.ex.plan.atoms) > act.index + 1:
+        if self.ex.queued:
             return False
         return not any(f.duration is not None and f.first <= act.index <= f.last for f in self._fragments)
 
@@ -813,8 +789,9 @@ def _initial(text: str, filename: str) -> tuple[Plan, str, Declarations]:
 def open_session(path: str | Path, *, device: str | None = None, baud: int = 115200,
                  on_event: Callable[[SessionEvent], None] | None = None, realtime: bool = True,
                  text: str | None = None, offsets: Sequence[str] = ()) -> LiveSession:
-    """Read a script, build the backend (simulation or ``device``), and return the session
-    (not yet started).  ``offsets``: the rig's calibration, as ``NAME=ANGLE`` texts
+    """Read a script, build the backend with :func:`~dmdl.automaton.backend.open_backend`
+    (the simulation for ``device=None``, else the rig at that path or URL, opened), and return
+    the session (not yet started).  ``offsets``: the rig's calibration, as ``NAME=ANGLE`` texts
     (:func:`dmdl.io.rig.parse_offsets`)."""
     from dmdl.checker import ScriptFileError
 
@@ -840,12 +817,5 @@ def open_session(path: str | Path, *, device: str | None = None, baud: int = 115
                 raise SessionError(exc.render()) from None
             raise SessionError(f"{name}: the file is not valid UTF-8") from None  # pragma: no cover
     plan, note, decls = _initial(text, name)
-    if device:
-        from dmdl.io.rig import RigBackend, parse_offsets
-
-        backend: Any = RigBackend(device, plan.plant, baud=baud, rate_hz=plan.rate_hz, u_max=float(plan.u_max[0]),
-                                  offsets=parse_offsets(offsets, plan.plant))
-        backend.open()
-    else:
-        backend = SimBackend(plan.plant, plan.rate_hz, u_max=plan.u_max)
+    backend = open_backend(device, plan, baud=baud, offsets=offsets)
     return LiveSession(decls, plan, backend, realtime=realtime, on_event=on_event, initial_note=note)
