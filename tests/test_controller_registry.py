@@ -408,10 +408,7 @@ class ReorderedCart(CartPendulum):
     def _f1(self, x, u):
         return self._f(x[None, :], u[None, :])[0]
 
-    _jacobian = None  # the complex step, on the reordered field
-
-    def _native_model(self):
-        return None
+    _jacobian = None  # the complex step, on the reordered field (overriding _f: the Python path)
 
     def _equilibria(self):
         return {"top": [0.0, 0.0, 0.0, 0.0], "bottom": [np.pi, 0.0, 0.0, 0.0]}

@@ -12,9 +12,10 @@ so a guard that fired within it can be located in continuous time on the 7th-ord
 output (the same interpolant as scipy's).
 
 :class:`NativeIntegrator` is the same integrator compiled (the C extension
-:mod:`dmdl.plants._native`, with the plant models' vector fields written in C): a plant that
-gives ``_native_model()`` is integrated there when the extension is built, and
-:class:`~dmdl.plants.sim.SimBackend` then does a whole sample in one C call.  Its kept steps are
+:mod:`dmdl.plants._native`), calling the plant's vector field as C: a catalogue model's from
+``_models.h``, generated from its equations, or a user plant's compiled on first use
+(:func:`native_model` says which, :func:`native_reason` why not); when there is one,
+:class:`~dmdl.plants.sim.SimBackend` does a whole sample in one C call.  Its kept steps are
 turned into :class:`StepRecord` objects only when asked for (a guard being located).
 """
 
