@@ -21,7 +21,6 @@ __all__ = [
     "plural",
 ]
 
-import difflib
 import math
 from collections.abc import Iterable
 
@@ -101,6 +100,8 @@ class LinkError(DmdlError, OSError):
 
 def did_you_mean(name: str, candidates: Iterable[str]) -> str | None:
     """The closest candidate to ``name`` by edit similarity, or None if none is close."""
+    import difflib  # only when a name is wrong: not on every start
+
     matches = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.6)
     return matches[0] if matches else None
 

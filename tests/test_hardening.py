@@ -377,10 +377,26 @@ class _Planted:
         return (Path.touch, (Path(self.marker),))
 
 
-def _check_in_fresh_process(env_extra: dict[str, str]) -> subprocess.CompletedProcess:
+def _check_in_fresh_process(env_extra: dict[str, str],
+                            script: Path = SCRIPTS / "torus.chor") -> subprocess.CompletedProcess:
     env = {**os.environ, **env_extra, "DMDL_PARSER_CACHE": "1"}
-    return subprocess.run([sys.executable, "-m", "dmdl", "check", str(SCRIPTS / "torus.chor")],
+    return subprocess.run([sys.executable, "-m", "dmdl", "check", str(script)],
                           capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
+
+
+def _lark_check_in_fresh_process(env_extra: dict[str, str], tmp_path: Path) -> subprocess.CompletedProcess:
+    """A check that needs Lark's parser, hence its cache: a valid script is parsed from the
+    table cache (JSON, no Lark), a syntax error by Lark for its diagnostic."""
+    bad = tmp_path / "syntax-error.chor"
+    bad.write_text("plant pendulum\natom a = hold\n")
+    proc = _check_in_fresh_process(env_extra, bad)
+    assert proc.returncode == 1 and "error[" in proc.stderr, proc.stderr
+    return proc
+
+
+def _lark_cache_file(cache: Path) -> Path:
+    (target,) = list((cache / "dmdl").glob("parser-*.pickle"))
+    return target
 
 
 def _cache_env(tmp_path: Path) -> tuple[dict[str, str], Path]:
@@ -400,8 +416,10 @@ def test_nothing_is_cached_or_loaded_in_the_shared_temp_directory(tmp_path):
     proc = _check_in_fresh_process(env)
     assert proc.returncode == 0, proc.stderr
     assert list(Path(env["TMPDIR"]).iterdir()) == []  # Lark's cache=True would have written here
-    files = list((cache / "dmdl").iterdir())
-    assert len(files) == 1 and files[0].name.startswith("parser-")
+    files = sorted(p.name for p in (cache / "dmdl").iterdir())
+    # Lark's tables (a pickle) and the fast path's (JSON), nothing else
+    assert len(files) == 2 and files[0].endswith(".pickle") and files[1].startswith("parser-table-"), files
+    assert all(name.startswith("parser-") for name in files)
     assert stat.S_IMODE((cache / "dmdl").stat().st_mode) == 0o700
 
 
@@ -412,7 +430,7 @@ def test_a_cache_file_another_user_could_have_written_is_never_loaded(tmp_path, 
     env, cache = _cache_env(tmp_path)
     marker = tmp_path / "pwned"
     assert _check_in_fresh_process(env).returncode == 0  # creates the private cache
-    (target,) = list((cache / "dmdl").iterdir())
+    target = _lark_cache_file(cache)
     if how == "group-writable-file":
         _plant(target, marker)
         target.chmod(0o666)
@@ -424,8 +442,7 @@ def test_a_cache_file_another_user_could_have_written_is_never_loaded(tmp_path, 
         _plant(evil, marker)
         target.unlink()
         target.symlink_to(evil)
-    proc = _check_in_fresh_process(env)
-    assert proc.returncode == 0, proc.stderr
+    _lark_check_in_fresh_process(env, tmp_path)
     assert not marker.exists(), "dmdl loaded a parser cache another user could have written"
     old = dict(os.environ)
     try:
@@ -442,11 +459,10 @@ def test_the_private_cache_is_trusted_like_the_users_own_files(tmp_path):
     env, cache = _cache_env(tmp_path)
     marker = tmp_path / "loaded"
     assert _check_in_fresh_process(env).returncode == 0
-    (target,) = list((cache / "dmdl").iterdir())
+    target = _lark_cache_file(cache)
     _plant(target, marker)
     target.chmod(0o644)
-    proc = _check_in_fresh_process(env)
-    assert proc.returncode == 0, proc.stderr
+    _lark_check_in_fresh_process(env, tmp_path)
     assert marker.exists()
 
 
@@ -455,10 +471,10 @@ def test_a_cache_file_owned_by_another_user_is_never_loaded(tmp_path):
     env, cache = _cache_env(tmp_path)
     marker = tmp_path / "pwned"
     assert _check_in_fresh_process(env).returncode == 0
-    (target,) = list((cache / "dmdl").iterdir())
+    target = _lark_cache_file(cache)
     _plant(target, marker)
     os.chown(target, 65534, 65534)  # nobody
-    assert _check_in_fresh_process(env).returncode == 0
+    _lark_check_in_fresh_process(env, tmp_path)
     assert not marker.exists()
 
 

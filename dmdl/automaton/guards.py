@@ -32,6 +32,7 @@ __all__ = [
     "NotSpec",
     "GuardSpec",
     "lower",
+    "brentq",
 ]
 
 import functools
@@ -377,3 +378,80 @@ def lower(spec: GuardSpec, plant: Plant | None = None) -> Guard:
     if isinstance(spec, NotSpec):
         return Negation([lower(p, plant) for p in spec.parts], spec.text)
     raise TypeError(f"not a guard specification: {spec!r}")
+
+
+# -- locating a guard's zero in continuous time --------------------------------------------------
+
+_BRENTQ_RTOL = 4 * 2.220446049250313e-16  # scipy's least rtol: 4 machine epsilons
+
+
+def brentq(f: Callable[[float], float], a: float, b: float, xtol: float = 2e-12,
+           rtol: float = _BRENTQ_RTOL, maxiter: int = 100) -> float:
+    """A zero of ``f`` in ``[a, b]`` (``f(a)`` and ``f(b)`` of opposite signs): the very steps
+    of ``scipy.optimize.brentq`` (scipy/optimize/Zeros/brentq.c, Brent's method by Charles
+    Harris), so the executor locates a guard without importing scipy.optimize (some 350
+    modules, a third of a second) and every located time stays bitwise what scipy gives:
+    Python floats are C doubles and each operation below is one of the C code's, in its order
+    (tests/test_guards_brentq.py compares the two on many functions).
+
+    Raises ValueError for a bad tolerance, for ``f(a)``, ``f(b)`` of the same sign and for a
+    NaN value of ``f``; RuntimeError if ``maxiter`` iterations do not converge.
+    """
+    if xtol <= 0:
+        raise ValueError(f"xtol too small ({xtol:g} <= 0)")
+    if rtol < _BRENTQ_RTOL:
+        raise ValueError(f"rtol too small ({rtol:g} < {_BRENTQ_RTOL:g})")
+
+    def value(x: float) -> float:
+        fx = float(f(x))
+        if fx != fx:
+            raise ValueError(f"The function value at x={x} is NaN; solver cannot continue.")
+        return fx
+
+    fabs, copysign = math.fabs, math.copysign
+    xpre, xcur = float(a), float(b)
+    xblk = fblk = spre = scur = 0.0
+    fpre = value(xpre)
+    fcur = value(xcur)
+    if fpre == 0:
+        return xpre
+    if fcur == 0:
+        return xcur
+    if (copysign(1.0, fpre) < 0) == (copysign(1.0, fcur) < 0):  # C's signbit()
+        raise ValueError("f(a) and f(b) must have different signs")
+    for _ in range(maxiter):
+        if fpre != 0 and fcur != 0 and (copysign(1.0, fpre) < 0) != (copysign(1.0, fcur) < 0):
+            xblk = xpre
+            fblk = fpre
+            spre = scur = xcur - xpre
+        if fabs(fblk) < fabs(fcur):
+            xpre, xcur, xblk = xcur, xblk, xcur
+            fpre, fcur, fblk = fcur, fblk, fcur
+        delta = (xtol + rtol * fabs(xcur)) / 2
+        sbis = (xblk - xcur) / 2
+        if fcur == 0 or fabs(sbis) < delta:
+            return xcur
+        if fabs(spre) > delta and fabs(fcur) < fabs(fpre):
+            if xpre == xblk:  # interpolate
+                stry = -fcur * (xcur - xpre) / (fcur - fpre)
+            else:  # extrapolate
+                dpre = (fpre - fcur) / (xpre - xcur)
+                dblk = (fblk - fcur) / (xblk - xcur)
+                stry = -fcur * (fblk * dblk - fpre * dpre) / (dblk * dpre * (fblk - fpre))
+            if 2 * fabs(stry) < min(fabs(spre), 3 * fabs(sbis) - delta):  # a good short step
+                spre = scur
+                scur = stry
+            else:  # bisect
+                spre = sbis
+                scur = sbis
+        else:  # bisect
+            spre = sbis
+            scur = sbis
+        xpre = xcur
+        fpre = fcur
+        if fabs(scur) > delta:
+            xcur += scur
+        else:
+            xcur += delta if sbis > 0 else -delta
+        fcur = value(xcur)
+    raise RuntimeError(f"Failed to converge after {maxiter} iterations, value is {xcur}")

@@ -11,6 +11,7 @@ __all__ = ["main", "EXIT_OK", "EXIT_INVALID", "EXIT_USAGE", "EXIT_FAULT", "EXIT_
 
 import argparse
 import importlib
+import importlib.util
 import sys
 from collections.abc import Sequence
 from types import ModuleType
@@ -35,6 +36,18 @@ COMMANDS: dict[str, str] = {
     "rig-emulator": "dmdl.cli.rig_emulator",
 }
 
+# The one-line help of each command, as its module's add_parser gives it: `dmdl --help` lists
+# the commands without importing their modules (some import numpy and rich at their top).
+# tests/test_cli_details.py checks these against the modules.
+SUMMARIES: dict[str, str] = {
+    "plants": "list the plant models, or show one in detail",
+    "controllers": "the controllers a script can name, and what each serves",
+    "check": "check a choreography script",
+    "run": "run a choreography on the simulated plant or a rig",
+    "repl": "type choreography fragments while the plant keeps running",
+    "rig-emulator": "pretend to be a pendulum rig on a pseudo-terminal or TCP port (for dmdl run --device)",
+}
+
 EPILOG = """\
 examples:
   dmdl plants                       the plant catalogue
@@ -48,18 +61,25 @@ exit codes: 0 ok, 1 script rejected, 2 usage error, 3 run faulted (stopped safel
 """
 
 
+def _load(name: str) -> ModuleType | None:
+    """The module of command ``name``, or None when it is not built."""
+    path = COMMANDS[name]
+    try:
+        return importlib.import_module(path)
+    except ModuleNotFoundError as exc:
+        if exc.name != path:  # a real import error inside the module: do not hide it
+            raise
+        return None
+
+
 def _available() -> dict[str, ModuleType]:
-    mods: dict[str, ModuleType] = {}
-    for name, path in COMMANDS.items():
-        try:
-            mods[name] = importlib.import_module(path)
-        except ModuleNotFoundError as exc:
-            if exc.name != path:  # a real import error inside the module: do not hide it
-                raise
-    return mods
+    mods = {name: _load(name) for name in COMMANDS}
+    return {name: mod for name, mod in mods.items() if mod is not None}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``dmdl`` parser with every command's arguments; with ``only``, that command's alone,
+    the others registered by their one-line help (their modules are not imported)."""
     parser = argparse.ArgumentParser(
         prog="dmdl",
         description="Choreograph dynamical systems: check and run DMDL scripts on simulated or real pendulums.",
@@ -68,15 +88,52 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"dmdl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for mod in _available().values():
-        mod.add_parser(sub)
+    for name in COMMANDS:
+        if only is None or name == only:
+            mod = _load(name)
+            if mod is not None:
+                mod.add_parser(sub)
+        elif importlib.util.find_spec(COMMANDS[name]) is not None:
+            # a stand-in: listed in `dmdl --help`; should it be parsed, main() parses again with
+            # the real one
+            stand_in = sub.add_parser(name, help=SUMMARIES.get(name), add_help=False)
+            stand_in.add_argument("rest", nargs=argparse.REMAINDER)
+            stand_in.set_defaults(_stand_in=name)
     return parser
+
+
+def _command(argv: Sequence[str]) -> str | None:
+    """The command ``argv`` names: its first word not an option (``dmdl`` has no option that
+    takes a value), if a known command."""
+    for word in argv:
+        if word == "--":
+            return None
+        if not word.startswith("-"):
+            return word if word in COMMANDS else None
+    return None
+
+
+def _one_blas_thread() -> None:
+    """Unless the user chose otherwise, numpy's and scipy's OpenBLAS start one thread, not one
+    per core: dmdl's matrices are at most 6x6, where a thread pool only costs its start-up (and
+    the first call's wake-up). Only before numpy is imported: later it would change nothing."""
+    import os
+
+    if "numpy" in sys.modules:
+        return
+    if not any(os.environ.get(v) for v in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``dmdl`` console script; returns the exit code."""
-    parser = build_parser()
+    _one_blas_thread()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(only=_command(argv) or "")
     args = parser.parse_args(argv)
+    if getattr(args, "_stand_in", None):  # a command _command() did not see: parse with all of them
+        parser = build_parser()
+        args = parser.parse_args(argv)
     if not getattr(args, "command", None):
         parser.print_help()
         return EXIT_USAGE

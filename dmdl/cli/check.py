@@ -90,9 +90,11 @@ def stdout_to_stderr(active: bool) -> Iterator[None]:
 def run(args: argparse.Namespace) -> int:
     from dmdl.checker import ScriptFileError, check_file
     from dmdl.errors import DmdlError
-    from dmdl.io.outputs import DOT_HEADER, check_output, open_output
 
     if args.dot:
+        # only for --dot: dmdl.io is the rig's serial stack too, which a check does without
+        from dmdl.io.outputs import DOT_HEADER, check_output, open_output
+
         try:
             check_output(args.dot, "dot", force=args.force)  # before the work, not after
         except DmdlError as exc:

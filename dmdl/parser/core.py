@@ -15,15 +15,16 @@ import gc
 import os
 import re
 from dataclasses import replace
-from typing import Any, cast
-
-from lark.exceptions import LarkError, UnexpectedInput
+from typing import TYPE_CHECKING, Any, cast
 
 from dmdl.parser import ast
 from dmdl.parser.diagnostics import Diagnostic, ScriptErrors, _sorted
 from dmdl.parser.fast import FastPathError, fast_parse
-from dmdl.parser.loader import PARSER_LOCK, get_fast_table, get_parser
+from dmdl.parser.loader import PARSER_LOCK, get_builder, get_fast_table, get_parser
 from dmdl.parser.syntax import span_at, syntax_diagnostic
+
+if TYPE_CHECKING:  # lark is imported only when the fast path fails (see _lark_parse)
+    from lark.exceptions import UnexpectedInput
 
 
 def parse(text: str | bytes, filename: str = "<string>") -> ast.Script:
@@ -54,39 +55,57 @@ def parse(text: str | bytes, filename: str = "<string>") -> ast.Script:
         text = text[1:]
     if "\x00" in text:
         raise ScriptErrors([_not_text(text, filename)], None)
-    parser, builder = get_parser()
+    builder = get_builder()
+    table = get_fast_table()
     with PARSER_LOCK:
         builder.file = filename
         builder.diagnostics = []
+        # The tree is acyclic: the cyclic collector only slows the building of large scripts.
+        gc_was_enabled = gc.isenabled()
+        gc.disable()
+        failure = None
         try:
-            # The tree is acyclic: the cyclic collector only slows the building of large scripts.
-            gc_was_enabled = gc.isenabled()
-            gc.disable()
             try:
-                decls: list[Any] = fast_parse(get_fast_table(), text)  # type: ignore[arg-type]
+                decls: list[Any] = fast_parse(table, text)  # type: ignore[arg-type]
             except FastPathError:
-                # the slow path gives Lark's own exception (for match_examples), or the tree
-                # when the fast lexer was more strict than Lark's (never less: see fast.py)
-                builder.diagnostics = []
-                # the inline AstBuilder makes parse() return the declarations, not a Tree
-                decls = cast(list[Any], parser.parse(text))
-            finally:
-                if gc_was_enabled:
-                    gc.enable()
-        except UnexpectedInput as err:
-            diag = _syntax(err, text, filename, parser)
-            raise ScriptErrors([diag], text) from None
+                decls, failure = _lark_parse(text)
         except RecursionError:
             raise ScriptErrors([_too_deep(text, filename)], text) from None
-        except LarkError as err:  # any other Lark failure is still reported, located at the start
-            raise ScriptErrors([Diagnostic("syntax", str(err).splitlines()[0], _start(filename))],
-                               text) from None
+        finally:
+            if gc_was_enabled:
+                gc.enable()
+        if failure is not None:
+            raise ScriptErrors([_lark_diagnostic(failure, text, filename)], text) from None
         deferred = builder.diagnostics
         builder.diagnostics = []
     try:
         return _assemble(decls, deferred, text, filename)
     except RecursionError:
         raise ScriptErrors([_too_deep(text, filename)], text) from None
+
+
+def _lark_parse(text: str) -> tuple[list[Any], Exception | None]:
+    """The slow path (under the parser's lock): the declarations, or Lark's own exception (with
+    its parser state, for match_examples); the tree also when the fast lexer was more strict
+    than Lark's (never less: see fast.py)."""
+    from lark.exceptions import LarkError
+
+    parser, builder = get_parser()
+    builder.diagnostics = []
+    try:
+        # the inline AstBuilder makes parse() return the declarations, not a Tree
+        return cast(list[Any], parser.parse(text)), None
+    except LarkError as err:
+        return [], err
+
+
+def _lark_diagnostic(err: Exception, text: str, filename: str) -> Diagnostic:
+    from lark.exceptions import UnexpectedInput
+
+    if isinstance(err, UnexpectedInput):
+        return _syntax(err, text, filename, get_parser()[0])
+    # any other Lark failure is still reported, located at the start
+    return Diagnostic("syntax", str(err).splitlines()[0], _start(filename))
 
 
 def parse_file(path: str | os.PathLike[str]) -> ast.Script:

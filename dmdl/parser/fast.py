@@ -16,16 +16,20 @@ other token is context free.  tests/test_parser.py compares both paths on every 
 
 from __future__ import annotations
 
-__all__ = ["FastPathError", "compile_table", "fast_parse"]
+__all__ = ["FastPathError", "TABLE_FORMAT", "compile_table", "fast_parse", "table_data", "table_from_data"]
 
 import re
-from typing import Any
-
-from lark import Lark
-from lark.parsers.lalr_analysis import Shift
+from typing import TYPE_CHECKING, Any
 
 from dmdl.parser.loader import KEYWORDS
 from dmdl.parser.transform import Tok
+
+if TYPE_CHECKING:
+    from lark import Lark
+
+#: The version of :func:`table_data`'s layout: a table cached on disk in another layout is
+#: rebuilt (:func:`dmdl.parser.loader.get_fast_table`).
+TABLE_FORMAT = 1
 
 
 class FastPathError(Exception):
@@ -116,14 +120,14 @@ class _Splice(list):  # type: ignore[type-arg]
     __slots__ = ()
 
 
-def _reducer(rule: Any, builder: Any) -> Any:
-    """The reduction for one rule: splice ``_rule`` children, inline ``?rule`` single children,
-    then call the builder's method: what Lark's ParseTreeBuilder does for this grammar
-    (keep_all_tokens, no placeholders)."""
-    name = rule.alias or rule.origin.name
-    splice = [i for i, sym in enumerate(rule.expansion) if not sym.is_term and sym.name.startswith("_")]
-    expand1 = bool(rule.options.expand1)
-    inline = rule.origin.name.startswith("_")
+def _reducer(rule: list[Any], builder: Any) -> Any:
+    """The reduction for one rule (``[name, origin, expansion, expand1]`` of :func:`table_data`):
+    splice ``_rule`` children, inline ``?rule`` single children, then call the builder's method:
+    what Lark's ParseTreeBuilder does for this grammar (keep_all_tokens, no placeholders)."""
+    name, origin, expansion, expand1 = rule
+    splice = [i for i, (is_term, sym) in enumerate(expansion) if not is_term and sym.startswith("_")]
+    expand1 = bool(expand1)
+    inline = origin.startswith("_")
     method = None if inline else getattr(builder, name, None)
     if method is None and not inline:
         if not expand1:
@@ -170,28 +174,65 @@ def _reducer(rule: Any, builder: Any) -> Any:
     return method
 
 
-def compile_table(parser: Lark, builder: Any) -> tuple[dict[int, dict[str, tuple[bool, Any]]], int, int]:
-    """Lark's LALR table with every reduce action resolved to (size, reducer, goto-symbol)."""
+def table_data(parser: Lark) -> dict[str, Any]:
+    """Lark's LALR table as plain data (JSON): what :func:`table_from_data` needs, without Lark.
+
+    ``rules`` holds each reduced rule as ``[name, origin, [[is_term, symbol], ...], expand1]``
+    (``name``: the alias, else the origin, as the callbacks are named); ``states`` maps each
+    state to ``{terminal: [shift, arg]}``, ``arg`` the next state of a shift or the index of the
+    rule a reduce reduces."""
+    from lark.parsers.lalr_analysis import Shift
+
     core = parser.parser.parser.parser  # ParsingFrontend -> LALR_Parser -> _Parser
     table = core.parse_table
-    reducers: dict[Any, tuple[int, Any, str]] = {}
-    states: dict[int, dict[str, tuple[bool, Any]]] = {}
+    index: dict[Any, int] = {}
+    rules: list[list[Any]] = []
+    states: dict[str, dict[str, list[Any]]] = {}
     for st, actions in table.states.items():
-        row: dict[str, tuple[bool, Any]] = {}
+        row: dict[str, list[Any]] = {}
         for term, (action, arg) in actions.items():
             if action is Shift:
-                row[term] = (True, arg)
-            else:
-                r = reducers.get(arg)
-                if r is None:
-                    size = len(arg.expansion)
-                    # a `?rule: other` reduction with one symbol leaves the value as it is
-                    unit = (size == 1 and arg.options.expand1 and not arg.expansion[0].is_term
-                            and not arg.expansion[0].name.startswith("_"))
-                    r = reducers[arg] = (size, None if unit else _reducer(arg, builder), arg.origin.name)
-                row[term] = (False, r)
-        states[st] = row
-    return states, table.start_states["start"], table.end_states["start"]
+                row[term] = [True, arg]
+                continue
+            i = index.get(arg)
+            if i is None:
+                i = index[arg] = len(rules)
+                rules.append([arg.alias or arg.origin.name, arg.origin.name,
+                              [[sym.is_term, sym.name] for sym in arg.expansion], bool(arg.options.expand1)])
+            row[term] = [False, i]
+        states[str(st)] = row
+    return {"format": TABLE_FORMAT, "rules": rules, "states": states,
+            "start": table.start_states["start"], "end": table.end_states["start"]}
+
+
+def table_from_data(data: dict[str, Any], builder: Any) -> tuple[dict[int, dict[str, tuple[bool, Any]]], int, int]:
+    """The table :func:`fast_parse` drives, every reduce action resolved to (size, reducer,
+    goto-symbol), from :func:`table_data`'s plain data and the AST builder."""
+    rules = data["rules"]
+    reducers: dict[int, tuple[int, Any, str]] = {}
+    states: dict[int, dict[str, tuple[bool, Any]]] = {}
+    for st, actions in data["states"].items():
+        row: dict[str, tuple[bool, Any]] = {}
+        for term, (shift, arg) in actions.items():
+            if shift:
+                row[term] = (True, int(arg))
+                continue
+            r = reducers.get(arg)
+            if r is None:
+                rule = rules[arg]
+                expansion = rule[2]
+                size = len(expansion)
+                # a `?rule: other` reduction with one symbol leaves the value as it is
+                unit = size == 1 and rule[3] and not expansion[0][0] and not expansion[0][1].startswith("_")
+                r = reducers[arg] = (size, None if unit else _reducer(rule, builder), rule[1])
+            row[term] = (False, r)
+        states[int(st)] = row
+    return states, int(data["start"]), int(data["end"])
+
+
+def compile_table(parser: Lark, builder: Any) -> tuple[dict[int, dict[str, tuple[bool, Any]]], int, int]:
+    """Lark's LALR table with every reduce action resolved to (size, reducer, goto-symbol)."""
+    return table_from_data(table_data(parser), builder)
 
 
 def fast_parse(table: tuple[dict[int, dict[str, tuple[bool, Any]]], int, int], text: str) -> Any:

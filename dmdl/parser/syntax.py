@@ -17,14 +17,15 @@ import re
 import unicodedata
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal, cast
-
-from lark.exceptions import UnexpectedCharacters, UnexpectedInput, UnexpectedToken
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 from dmdl.errors import did_you_mean
 from dmdl.parser.ast import Span
 from dmdl.parser.diagnostics import Diagnostic
 from dmdl.parser.units import UNITS
+
+if TYPE_CHECKING:  # lark is imported only when a script has a syntax error
+    from lark.exceptions import UnexpectedInput, UnexpectedToken
 
 DECLARATIONS = ("plant", "point", "orbit", "atom", "choreography", "run")
 PLANT_CLAUSES = ("input", "rate", "start")
@@ -364,6 +365,8 @@ def syntax_diagnostic(err: UnexpectedInput, text: str, file: str,
                       parse_fn: Callable[[str], Any]) -> Diagnostic:
     """The diagnostic for a Lark failure on ``text``; ``parse_fn`` parses an example (the same
     parser, for ``match_examples``)."""
+    from lark.exceptions import UnexpectedCharacters, UnexpectedToken
+
     if isinstance(err, UnexpectedCharacters):
         # lark declares pos_in_stream None on the base class; the lexer's error always sets it
         return character_diagnostic(text, file, cast(int, err.pos_in_stream))

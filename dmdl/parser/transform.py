@@ -12,14 +12,15 @@ from __future__ import annotations
 __all__ = ["AstBuilder", "Tok", "token_span"]
 
 from dataclasses import replace
-from typing import Any, cast
-
-from lark import Token, Transformer
+from typing import TYPE_CHECKING, Any, cast
 
 from dmdl.errors import did_you_mean
 from dmdl.parser import ast
 from dmdl.parser.ast import Span
 from dmdl.parser.diagnostics import Diagnostic
+
+if TYPE_CHECKING:
+    from lark import Token
 
 ATOM_KINDS = ("hold", "move", "turn", "circle", "affine")
 AFFINE_PARAMS = ("u", "K", "d", "y")
@@ -48,7 +49,16 @@ class Tok:
         return self.value
 
 
-_TOKENS = (Token, Tok)
+#: The token types the callbacks meet: the fast path's :class:`Tok`, and ``lark.Token`` once
+#: Lark parses (:func:`dmdl.parser.loader.get_parser` adds it: lark is not imported before).
+_TOKENS: tuple[type, ...] = (Tok,)
+
+
+def register_token_type(cls: type) -> None:
+    """Let the callbacks treat ``cls`` (``lark.Token``) as a token."""
+    global _TOKENS
+    if cls not in _TOKENS:
+        _TOKENS = (*_TOKENS, cls)
 
 
 def token_span(file: str, tok: Token | Tok) -> Span:
@@ -123,14 +133,16 @@ def _unparen(item: Any) -> ast.Item:
     return item  # type: ignore[no-any-return]
 
 
-class AstBuilder(Transformer):  # type: ignore[type-arg]
+class AstBuilder:
     """Lark callbacks: one method per rule (or alias) of grammar/dmdl.lark.
 
-    ``file`` is set by the parser before each parse (under its lock); spans name it.
+    ``file`` is set by the parser before each parse (under its lock); spans name it.  A plain
+    class, not a ``lark.Transformer``: the fast path runs without importing lark, and Lark's
+    inline transformer needs only the methods (a rule without one becomes a ``Tree``, as
+    ``Transformer.__default__`` would make it).
     """
 
     def __init__(self) -> None:
-        super().__init__(visit_tokens=False)
         self.file = "<string>"
         self.diagnostics: list[Diagnostic] = []
 
@@ -138,8 +150,8 @@ class AstBuilder(Transformer):  # type: ignore[type-arg]
     def _span(self, first: Any, last: Any) -> Span:
         # the hot path of the parser: no intermediate Span for tokens (and no cast: a token and
         # a Span have the same position fields, which lark's Token types as Optional)
-        a: Any = first if type(first) is Tok or isinstance(first, Token) else first.span
-        b: Any = last if type(last) is Tok or isinstance(last, Token) else last.span
+        a: Any = first if type(first) is Tok or isinstance(first, _TOKENS) else first.span
+        b: Any = last if type(last) is Tok or isinstance(last, _TOKENS) else last.span
         return Span(self.file, a.line, a.column, b.end_line, b.end_column, a.start_pos, b.end_pos)
 
     def _sp(self, x: Any) -> Span:
@@ -222,7 +234,7 @@ class AstBuilder(Transformer):  # type: ignore[type-arg]
 
     def start_clause(self, c: list[Any]) -> _Clause:
         target = c[2]
-        value = self._name(target) if isinstance(target, _TOKENS) else target
+        value = self._name(cast(Tok, target)) if isinstance(target, _TOKENS) else target
         return _Clause("start", value, self._span(c[0], c[-1]))
 
     def point_decl(self, c: list[Any]) -> ast.PointDecl:
