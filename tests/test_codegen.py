@@ -165,3 +165,21 @@ def test_constants_are_computed_once_from_the_parameters():
     assert p.constants() == {"w0sq": 0.109 * 9.81 / 0.035, "b": 0.109 * 0.5 / 0.035}
     assert native_model(p).params == (0.109 * 9.81 / 0.035, 0.109 * 0.5 / 0.035)
     assert math.isclose(p.vertical_link().w0sq, 0.109 * 9.81 / 0.035)
+
+
+def test_a_compiled_model_another_user_could_have_written_is_never_loaded(tmp_path, monkeypatch):
+    # loading a shared object runs its code: the cached library must be this user's own, as
+    # every file of the private cache (docs/safety.md)
+    import dmdl.plants.codegen as codegen
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(codegen, "_COMPILED", {})
+    spec = native_model(Gyro())
+    assert spec is not None
+    (lib,) = (tmp_path / "dmdl" / "models").glob("*.so")
+    lib.chmod(0o666)
+    monkeypatch.setattr(codegen, "_COMPILED", {})
+    plant = Gyro()
+    assert native_model(plant) is None
+    assert "no one else can write" in native_reason(plant)
+    assert SimBackend(plant, 50).integrator_kind == "python"

@@ -57,7 +57,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import brentq
+from dmdl.automaton.guards import brentq
 
 from dmdl.automaton.backend import Backend
 from dmdl.automaton.guards import Guard, GuardContext, GuardError

@@ -8,15 +8,53 @@ the law ``u = -b'K x`` (4.4) (:func:`thesis_gain`).
 
 from __future__ import annotations
 
-from dmdl.control.base import Controller, LinearFeedback
-from dmdl.control.circling import CirclingController, TransitionController, top_link_energy
-from dmdl.control.fla import FLAFeedback, FLAResult, fla, fla_plant, fla_weighted
-from dmdl.control.hold import HoldController
-from dmdl.control.lqr import controllable, lqr, stabilizable, thesis_gain, thesis_riccati
-from dmdl.control.mingain import MinGainResult, min_gain, min_gain_result
-from dmdl.control.pulses import BeanTrain, DumbbellTrain, pulse_count, winding_count
-from dmdl.control.roa import Region, StationarySet, region_of_attraction, stationary_set
-from dmdl.control.swingup import EnergyControl, SwingUpPulse, link_energy
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from dmdl.control.base import Controller, LinearFeedback
+    from dmdl.control.circling import CirclingController, TransitionController, top_link_energy
+    from dmdl.control.fla import FLAFeedback, FLAResult, fla, fla_plant, fla_weighted
+    from dmdl.control.hold import HoldController
+    from dmdl.control.lqr import controllable, lqr, stabilizable, thesis_gain, thesis_riccati
+    from dmdl.control.mingain import MinGainResult, min_gain, min_gain_result
+    from dmdl.control.pulses import BeanTrain, DumbbellTrain, pulse_count, winding_count
+    from dmdl.control.roa import Region, StationarySet, region_of_attraction, stationary_set
+    from dmdl.control.swingup import EnergyControl, SwingUpPulse, link_energy
+
+# name -> module: each is imported when first asked for, so that importing one controller's
+# module (dmdl.control.base, by the executor) does not import every other (a fast start)
+_LAZY: dict[str, str] = {
+    "Controller": "dmdl.control.base",
+    "LinearFeedback": "dmdl.control.base",
+    "CirclingController": "dmdl.control.circling",
+    "TransitionController": "dmdl.control.circling",
+    "top_link_energy": "dmdl.control.circling",
+    "FLAFeedback": "dmdl.control.fla",
+    "FLAResult": "dmdl.control.fla",
+    "fla": "dmdl.control.fla",
+    "fla_plant": "dmdl.control.fla",
+    "fla_weighted": "dmdl.control.fla",
+    "HoldController": "dmdl.control.hold",
+    "controllable": "dmdl.control.lqr",
+    "lqr": "dmdl.control.lqr",
+    "stabilizable": "dmdl.control.lqr",
+    "thesis_gain": "dmdl.control.lqr",
+    "thesis_riccati": "dmdl.control.lqr",
+    "MinGainResult": "dmdl.control.mingain",
+    "min_gain": "dmdl.control.mingain",
+    "min_gain_result": "dmdl.control.mingain",
+    "BeanTrain": "dmdl.control.pulses",
+    "DumbbellTrain": "dmdl.control.pulses",
+    "pulse_count": "dmdl.control.pulses",
+    "winding_count": "dmdl.control.pulses",
+    "Region": "dmdl.control.roa",
+    "StationarySet": "dmdl.control.roa",
+    "region_of_attraction": "dmdl.control.roa",
+    "stationary_set": "dmdl.control.roa",
+    "EnergyControl": "dmdl.control.swingup",
+    "SwingUpPulse": "dmdl.control.swingup",
+    "link_energy": "dmdl.control.swingup",
+}
 
 __all__ = [
     "Controller",
@@ -50,3 +88,18 @@ __all__ = [
     "TransitionController",
     "top_link_energy",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'dmdl.control' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

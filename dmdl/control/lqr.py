@@ -183,10 +183,15 @@ def _check_design(A: FloatArray, B: FloatArray, Q: FloatArray, tol: float) -> No
 
 
 def _solve_are(A: FloatArray, B: FloatArray, Q: FloatArray, R: FloatArray) -> FloatArray:
-    import scipy.linalg  # here, not at the top: dmdl's start-up does without scipy
+    from dmdl.parser.loader import cached_arrays
+
+    def solve() -> tuple[FloatArray]:
+        import scipy.linalg  # only when not cached: dmdl's start-up does without scipy
+
+        return (scipy.linalg.solve_continuous_are(A, B, Q, R),)
 
     try:
-        S = scipy.linalg.solve_continuous_are(A, B, Q, R)
+        (S,) = cached_arrays("care", solve, A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise ControlDesignError(f"the Riccati equation could not be solved: {exc}") from None
     return 0.5 * (S + S.T)

@@ -134,9 +134,14 @@ def zoh(A: ArrayLike, B: ArrayLike, dt: float) -> tuple[FloatArray, FloatArray]:
     M = np.zeros((n + m, n + m))
     M[:n, :n] = A_
     M[:n, n:] = B_
-    import scipy.linalg  # here, not at the top: dmdl's start-up does without scipy
+    from dmdl.parser.loader import cached_arrays
 
-    E = scipy.linalg.expm(M * h)
+    def expm() -> tuple[FloatArray]:
+        import scipy.linalg  # only when not cached: dmdl's start-up does without scipy
+
+        return (scipy.linalg.expm(M * h),)
+
+    (E,) = cached_arrays("expm", expm, M, h)
     return np.ascontiguousarray(E[:n, :n]), np.ascontiguousarray(E[:n, n:])
 
 

@@ -1,14 +1,32 @@
 """Serial rig I/O: COBS framing, CRC, the protocol v1 codec, transports, the rig backend, logs,
 and the rig emulator (the device side, for tests without hardware).
 
-Importing this package registers it with pyserial as a URL handler package
-(:mod:`dmdl.io.transport`), so that ``serial.serial_for_url("emu://PLANT?...")`` runs the
+Importing :mod:`dmdl.io.transport` (the rig backend and ``--device`` do; this package's names
+are imported on first use) registers the package with pyserial as a URL handler package, so that ``serial.serial_for_url("emu://PLANT?...")`` runs the
 emulator in process (:mod:`dmdl.io.protocol_emu`)."""
 
 from __future__ import annotations
 
 __all__ = ["RigBackend", "open_transport", "RunLog", "open_log"]
 
-from dmdl.io.log import RunLog, open_log
-from dmdl.io.rig import RigBackend
-from dmdl.io.transport import open_transport
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from dmdl.io.log import RunLog, open_log
+    from dmdl.io.rig import RigBackend
+    from dmdl.io.transport import open_transport
+
+# imported when first asked for: the executor's log writer does not need the serial stack
+_LAZY = {"RunLog": "dmdl.io.log", "open_log": "dmdl.io.log", "RigBackend": "dmdl.io.rig",
+         "open_transport": "dmdl.io.transport"}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'dmdl.io' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value

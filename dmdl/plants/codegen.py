@@ -24,13 +24,10 @@ from __future__ import annotations
 
 __all__ = ["CompiledModel", "c_function", "compiled_model", "generate_catalogue", "model_key", "main"]
 
-import hashlib
 import os
 import re
-import shutil
-import subprocess
+import stat
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -225,6 +222,8 @@ _COMPILED: dict[str, CompiledModel | str] = {}
 
 
 def _compiler() -> str | None:
+    import shutil
+
     cc = os.environ.get("CC") or "cc"
     return shutil.which(cc.split()[0]) and cc
 
@@ -255,7 +254,11 @@ def compiled_model(plant: Plant) -> CompiledModel | str:
 
 
 def _build(source: str) -> CompiledModel | str:
+    # imported here: only a user plant's first use compiles anything
     import ctypes
+    import hashlib
+    import subprocess
+    import tempfile
 
     from dmdl.parser.loader import private_cache_directory
 
@@ -272,7 +275,17 @@ def _build(source: str) -> CompiledModel | str:
     except OSError as exc:
         return f"no cache directory for compiled models ({exc})"
     lib = cache / f"{digest}.so"
-    if not lib.exists():
+    from dmdl.cache import _private
+
+    try:  # loading a shared object runs its code: only one this user wrote, as for every cache file
+        if not _private(str(cache), os.getuid(), kind=stat.S_IFDIR, private=True):
+            return f"the compiled-model cache {cache} is not a private directory of this user"
+        trusted = os.path.lexists(lib) and _private(str(lib), os.getuid(), kind=stat.S_IFREG, private=False)
+    except OSError as exc:
+        return f"the compiled-model cache is unusable ({exc})"
+    if os.path.lexists(lib) and not trusted:
+        return f"{lib} is not a file of this user that no one else can write: not loaded"
+    if not trusted:
         with tempfile.TemporaryDirectory(dir=cache) as tmp:
             src = Path(tmp) / "model.c"
             src.write_text(source)

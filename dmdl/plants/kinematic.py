@@ -4,8 +4,6 @@ from __future__ import annotations
 
 __all__ = ["DoubleIntegrator", "Torus", "AnalogCounter"]
 
-import numpy as np
-
 from dmdl.plants.base import Plant
 
 

@@ -115,7 +115,8 @@ class SimBackend(Backend):
             self.integrator_kind = "python"
         self._n = plant.n_states
         self.noise = noise
-        self.rng = np.random.default_rng(seed)
+        self._seed = seed
+        self._rng: np.random.Generator | None = None
         self.t = 0.0
         self.x = np.zeros(plant.n_states)
         self._u_last = np.zeros(plant.n_inputs)
@@ -124,6 +125,14 @@ class SimBackend(Backend):
         self.stopped = False
         #: True between :meth:`safe_stop` and :meth:`resume`: every step applies u = 0
         self.safe_stopped = False
+
+    @property
+    def rng(self) -> np.random.Generator:
+        """The sensor noise's generator (seeded with ``seed``), made on first use: a run without
+        noise does not import numpy.random."""
+        if self._rng is None:
+            self._rng = np.random.default_rng(self._seed)
+        return self._rng
 
     @property
     def capabilities(self) -> Capabilities:
