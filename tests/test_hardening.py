@@ -416,11 +416,14 @@ def test_nothing_is_cached_or_loaded_in_the_shared_temp_directory(tmp_path):
     proc = _check_in_fresh_process(env)
     assert proc.returncode == 0, proc.stderr
     assert list(Path(env["TMPDIR"]).iterdir()) == []  # Lark's cache=True would have written here
-    files = sorted(p.name for p in (cache / "dmdl").iterdir())
-    # Lark's tables (a pickle) and the fast path's (JSON), nothing else
+    files = sorted(p.name for p in (cache / "dmdl").iterdir() if p.name != "verdicts")
+    # Lark's tables (a pickle) and the fast path's (JSON), and the kept verdict, nothing else
     assert len(files) == 2 and files[0].endswith(".pickle") and files[1].startswith("parser-table-"), files
     assert all(name.startswith("parser-") for name in files)
     assert stat.S_IMODE((cache / "dmdl").stat().st_mode) == 0o700
+    verdicts = list((cache / "dmdl" / "verdicts").iterdir())
+    assert len(verdicts) == 1 and stat.S_IMODE(verdicts[0].stat().st_mode) == 0o600
+    assert stat.S_IMODE((cache / "dmdl" / "verdicts").stat().st_mode) == 0o700
 
 
 @pytest.mark.parametrize("how", ["group-writable-file", "world-writable-dir", "symlink"])

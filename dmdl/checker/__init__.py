@@ -6,27 +6,33 @@ for a valid script, the :class:`~dmdl.automaton.plan.Plan` the executor runs.
 
 from typing import TYPE_CHECKING, Any
 
-from dmdl.checker.check import (
-    CheckResult,
-    ScriptFileError,
-    check_bytes,
-    check_file,
-    check_script,
-    check_source,
-)
-
 if TYPE_CHECKING:
+    from dmdl.checker.check import (
+        CheckResult,
+        ScriptFileError,
+        check_bytes,
+        check_file,
+        check_script,
+        check_source,
+    )
     from dmdl.checker.fragment import check_fragment
+
+_FROM_CHECK = frozenset({"CheckResult", "ScriptFileError", "check_bytes", "check_file", "check_script", "check_source"})
 
 
 def __getattr__(name: str) -> Any:
-    # the REPL's fragment checker is imported when first asked for: `dmdl check` and
-    # `dmdl run` start without it
-    if name == "check_fragment":
-        from dmdl.checker.fragment import check_fragment
+    # imported when first asked for: a kept verdict (dmdl.checker.verdicts) answers `dmdl check`
+    # without the checker, and `dmdl check`/`dmdl run` start without the REPL's fragment checker
+    if name in _FROM_CHECK:
+        from dmdl.checker import check
 
-        return check_fragment
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+        value = getattr(check, name)
+    elif name == "check_fragment":
+        from dmdl.checker.fragment import check_fragment as value
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
 
 
 __all__ = [

@@ -1489,10 +1489,11 @@ class ScriptFileError(DmdlError, OSError):
     """The script file cannot be read (a usage error: exit 2)."""
 
 
-def check_file(path: str | Path, *, delay_samples: int = 0) -> CheckResult:
+def check_file(path: str | Path, *, delay_samples: int = 0, simulate: bool = True) -> CheckResult:
     """Read, parse and check a script file; an unreadable file raises :class:`ScriptFileError`.
 
-    ``delay_samples``: the backend's command delay in samples (the rig declares 1)."""
+    ``delay_samples``: the backend's command delay in samples (the rig declares 1).
+    ``simulate=False`` skips the nominal simulation pass (see :func:`check_script`)."""
     from dmdl.parser.core import MAX_SCRIPT_BYTES
 
     name = str(path)
@@ -1503,10 +1504,10 @@ def check_file(path: str | Path, *, delay_samples: int = 0) -> CheckResult:
         raise ScriptFileError(f"cannot read {name}: it is a directory") from None
     except OSError as exc:
         raise ScriptFileError(f"cannot read {name}: {exc.strerror or exc}") from None
-    return check_bytes(data, name, delay_samples=delay_samples)
+    return check_bytes(data, name, delay_samples=delay_samples, simulate=simulate)
 
 
-def check_bytes(data: bytes | str, filename: str, *, delay_samples: int = 0) -> CheckResult:
+def check_bytes(data: bytes | str, filename: str, *, delay_samples: int = 0, simulate: bool = True) -> CheckResult:
     """Parse and check script bytes (decoded as UTF-8) or text."""
     from dmdl.parser import parse
 
@@ -1522,7 +1523,7 @@ def check_bytes(data: bytes | str, filename: str, *, delay_samples: int = 0) -> 
                           + (f": {detail}" if detail else ""), ast.Span(filename, 1, 1, 1, 2, 0, 1),
                           "this is a bug in dmdl: please report it with the script")
         return CheckResult(False, [diag], "", filename)
-    return check_script(script, delay_samples=delay_samples)
+    return check_script(script, delay_samples=delay_samples, simulate=simulate)
 
 
 DECLARATION_KEYWORDS = ("atom", "point", "orbit", "choreography")

@@ -87,7 +87,50 @@ def stdout_to_stderr(active: bool) -> Iterator[None]:
         os.close(saved)
 
 
+class _Tee:
+    """A text stream that writes through to ``stream`` and keeps a copy (for the kept verdict)."""
+
+    def __init__(self, stream: object) -> None:
+        self.stream = stream
+        self.parts: list[str] = []
+
+    def write(self, text: str) -> int:
+        self.parts.append(text)
+        return self.stream.write(text)  # type: ignore[attr-defined, no-any-return]
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.stream, name)
+
+
 def run(args: argparse.Namespace) -> int:
+    """Check the script; an unchanged script checked before is answered from its kept verdict
+    (:mod:`dmdl.checker.verdicts`) without importing the checker."""
+    from dmdl.checker import verdicts
+
+    keep = not (args.dot or args.automaton)  # those need the plan's graph: always checked afresh
+    data = verdicts.read_script(args.script) if keep else None
+    options: dict[str, object] = {"command": "check", "json": bool(args.json), "delay": args.delay}
+    if data is not None:
+        kept = verdicts.lookup(data, str(args.script), options)
+        if kept is not None:
+            sys.stdout.write(kept.stdout)
+            sys.stderr.write(kept.stderr)
+            return kept.code
+    out, err = _Tee(sys.stdout), _Tee(sys.stderr)
+    saved = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = out, err  # type: ignore[assignment]
+    try:
+        code, ok = _check(args)
+    finally:
+        sys.stdout, sys.stderr = saved
+    if data is not None and ok is not None:
+        verdicts.store(data, str(args.script), options, verdicts.Verdict(ok, "".join(out.parts), "".join(err.parts), code))
+    return code
+
+
+def _check(args: argparse.Namespace) -> tuple[int, bool | None]:
+    """The check itself: its exit code, and whether the script was accepted (None: no verdict,
+    a usage error)."""
     from dmdl.checker import ScriptFileError, check_file
     from dmdl.errors import DmdlError
 
@@ -99,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
             check_output(args.dot, "dot", force=args.force)  # before the work, not after
         except DmdlError as exc:
             print(f"dmdl check: error: --dot: {exc}", file=sys.stderr)
-            return EXIT_USAGE
+            return EXIT_USAGE, None
     try:
         with stdout_to_stderr(args.json):
             result = check_file(args.script, delay_samples=args.delay)
@@ -111,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
                                                          "related": []}], "warnings": [], "atoms": []}))
         else:
             print(f"dmdl check: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        return EXIT_USAGE, None
     graph = None
     if result.ok and result.plan is not None and (args.automaton or args.dot):
         from dmdl.automaton.graph import build_graph
@@ -124,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
             except (DmdlError, OSError) as exc:
                 print(f"dmdl check: error: cannot write {args.dot}: {getattr(exc, 'strerror', None) or exc}",
                       file=sys.stderr)
-                return EXIT_USAGE
+                return EXIT_USAGE, None
     if args.json:
         out = result.to_json()
         if graph is not None and args.automaton:
@@ -150,4 +193,5 @@ def run(args: argparse.Namespace) -> int:
                 print(f"wrote {args.dot}")
         else:
             print(f"{args.script}: {plural(result.n_errors, 'error')}", file=sys.stderr)
-    return EXIT_OK if result.ok else EXIT_INVALID
+    internal = any(d.code == "internal-error" for d in result.diagnostics)  # a bug: never kept
+    return (EXIT_OK if result.ok else EXIT_INVALID), (None if internal else bool(result.ok))

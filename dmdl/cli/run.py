@@ -151,7 +151,7 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
     from dmdl.automaton.backend import device_capabilities, open_backend
     from dmdl.automaton.executor import Executor, RunResult
     from dmdl.automaton.history import History, Tee
-    from dmdl.checker import ScriptFileError, check_file
+    from dmdl.checker import ScriptFileError, check_file, verdicts
     from dmdl.cli.display import make_observer
     from dmdl.errors import DmdlError
     from dmdl.io.log import open_log
@@ -177,7 +177,18 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
     try:
         # a rig's command delay (one sample) is part of what the holds are verified on
         delay = device_capabilities(args.device).input_delay_samples
-        result = check_file(args.script, delay_samples=delay)
+        # the checker's nominal simulation is skipped when a kept verdict of this exact script
+        # and code already passed it (dmdl.checker.verdicts); everything else is checked again
+        data = verdicts.read_script(args.script)
+        run_key: dict[str, object] = {"command": "run", "delay": delay}
+        proven = data is not None and any(
+            (v := verdicts.lookup(data, str(args.script), k)) is not None and v.ok
+            for k in (run_key, {"command": "check", "json": False, "delay": delay},
+                      {"command": "check", "json": True, "delay": delay}))
+        result = check_file(args.script, delay_samples=delay, simulate=not proven)
+        if data is not None and not proven and not any(d.code == "internal-error" for d in result.diagnostics):
+            verdicts.store(data, str(args.script), run_key,
+                           verdicts.Verdict(bool(result.ok), "", "", EXIT_OK if result.ok else EXIT_INVALID))
     except ScriptFileError as exc:
         print(f"dmdl run: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

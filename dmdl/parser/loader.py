@@ -30,6 +30,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from dmdl.cache import _private, _write_private, private_cache_directory
 from dmdl.parser.transform import AstBuilder, register_token_type
 
 if TYPE_CHECKING:
@@ -110,14 +111,6 @@ def get_parser() -> tuple[Lark, AstBuilder]:
     if parser is None:
         parser = Lark(grammar_text(), **kwargs)  # type: ignore[arg-type]
     return parser, builder
-
-
-def _private(path: str, uid: int, *, kind: int, private: bool) -> bool:
-    """``path`` is of ``kind`` (not a symlink), owned by ``uid``, writable by no one else (and,
-    with ``private``, not readable by anyone else either)."""
-    st = os.lstat(path)
-    mask = 0o077 if private else 0o022
-    return stat.S_IFMT(st.st_mode) == kind and st.st_uid == uid and not st.st_mode & mask
 
 
 def parser_cache_file(grammar: str) -> str | None:
@@ -237,29 +230,6 @@ def cached_arrays(kind: str, compute: Callable[[], Sequence[Any]], *inputs: Any)
     return tuple(a.copy() for a in out)
 
 
-def private_cache_directory() -> str | None:
-    """dmdl's cache directory, ``$XDG_CACHE_HOME/dmdl`` (default ``~/.cache/dmdl``), created mode
-    0700, or None: where there are no user ids (Windows), for a relative ``XDG_CACHE_HOME`` (an
-    unexpanded ~ is not a place to trust), or unless it and its parent are real directories
-    owned by this user and writable by no one else, the directory itself private.  The parser
-    tables and the certified regions (:mod:`dmdl.control.certify`) are kept there."""
-    if not hasattr(os, "getuid"):
-        return None
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    if not os.path.isabs(base):
-        return None
-    folder = os.path.join(base, "dmdl")
-    uid = os.getuid()
-    try:
-        os.makedirs(folder, mode=0o700, exist_ok=True)
-        if not (_private(base, uid, kind=stat.S_IFDIR, private=False)
-                and _private(folder, uid, kind=stat.S_IFDIR, private=True)):
-            return None
-    except OSError:
-        return None
-    return folder
-
-
 @functools.lru_cache(maxsize=1)
 def get_fast_table() -> object:
     """The LALR table of :func:`get_parser`'s parser, compiled for :mod:`dmdl.parser.fast`:
@@ -309,25 +279,3 @@ def _store_table(path: str, data: dict[str, Any]) -> None:
     _write_private(path, {**data, "grammar": _table_key(), "lark": lark_version()}, ".parser-table-")
 
 
-def _write_private(path: str, data: Any, prefix: str) -> None:
-    """Write ``data`` as JSON atomically (a private temporary file, then ``os.replace``), never
-    through a symlink; failures are ignored (a cache)."""
-    import tempfile  # only to write: a warm start reads
-
-    tmp = None
-    try:
-        if os.path.islink(path):
-            return
-        fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=os.path.dirname(path))
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, separators=(",", ":"))
-        os.replace(tmp, path)
-        tmp = None
-    except (OSError, TypeError, ValueError):
-        pass
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
