@@ -67,12 +67,46 @@ __all__ = [
     "Script",
 ]
 
-from dataclasses import dataclass
-from typing import Literal, Union
+from dataclasses import dataclass, fields
+from typing import Any, Literal, Union
+
+# The nodes are frozen, slotted dataclasses.  Their __eq__, __hash__ and __repr__ are the
+# dataclass ones written once here (on Span and Node) rather than generated for each of the 38
+# classes: generating them costs ~10 ms at every start of dmdl, the same semantics cost nothing.
+_FIELDS: dict[type, tuple[str, ...]] = {}
 
 
-@dataclass(frozen=True, slots=True)
-class Span:
+def _names(cls: type) -> tuple[str, ...]:
+    names = _FIELDS.get(cls)
+    if names is None:
+        names = _FIELDS[cls] = tuple(f.name for f in fields(cls))  # type: ignore[arg-type]
+    return names
+
+
+class _DataclassMethods:
+    """``__eq__``, ``__hash__`` and ``__repr__`` exactly as ``@dataclass(frozen=True)`` makes
+    them: fields compared and hashed as a tuple, in order, for the same class only."""
+
+    __slots__ = ()
+
+    def _astuple(self) -> tuple[Any, ...]:
+        return tuple(getattr(self, n) for n in _names(type(self)))
+
+    def __eq__(self, other: object) -> bool:
+        if other.__class__ is not self.__class__:
+            return NotImplemented
+        return self._astuple() == other._astuple()  # type: ignore[attr-defined, no-any-return]
+
+    def __hash__(self) -> int:
+        return hash(self._astuple())
+
+    def __repr__(self) -> str:
+        inner = ", ".join(f"{n}={getattr(self, n)!r}" for n in _names(type(self)))
+        return f"{type(self).__qualname__}({inner})"
+
+
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
+class Span(_DataclassMethods):
     """Where a node stands in its source.
 
     Lines and columns count from 1; ``end_column`` is one past the last character (so a
@@ -108,8 +142,8 @@ class Span:
         return f"{self.file}:{self.line}:{self.column}"
 
 
-@dataclass(frozen=True, slots=True)
-class Node:
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
+class Node(_DataclassMethods):
     """Base of every syntax node: it knows its :class:`Span`."""
 
     span: Span
@@ -118,7 +152,7 @@ class Node:
 # ---------------------------------------------------------------- expressions
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Number(Node):
     """A numeric literal with an optional unit written right after it: ``2 s``, ``20 rad/s^2``.
 
@@ -130,14 +164,14 @@ class Number(Node):
     text: str
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Name(Node):
     """An identifier: a state or input coordinate, a point, an atom, ``pi``, ``energy``..."""
 
     id: str
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class BinOp(Node):
     """``left op right`` with ``op`` one of ``+ - * / ^``."""
 
@@ -146,7 +180,7 @@ class BinOp(Node):
     right: Expr
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class UnaryOp(Node):
     """``-x`` or ``+x``."""
 
@@ -154,7 +188,7 @@ class UnaryOp(Node):
     operand: Expr
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Call(Node):
     """A function in an expression: ``diag(1, 1, 10, 1)``, ``eye(4)``, ``abs(u)``."""
 
@@ -162,14 +196,14 @@ class Call(Node):
     args: tuple[Expr, ...]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Vector(Node):
     """``[a, b, c]``."""
 
     items: tuple[Expr, ...]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Matrix(Node):
     """``[[a, b], [c, d]]``: a vector whose entries are all vectors (rows may be ragged here;
     the evaluator reports it)."""
@@ -178,7 +212,7 @@ class Matrix(Node):
     row_spans: tuple[Span, ...]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Tuple(Node):
     """``(a, b)``: only meaningful as the output map of an affine atom, ``y = (theta1, theta2)``."""
 
@@ -191,7 +225,7 @@ Expr = Union[Number, Name, BinOp, UnaryOp, Call, Vector, Matrix, Tuple]
 # ---------------------------------------------------------------- plant, points, orbits
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Kwarg(Node):
     """``name = value`` in a plant's or a controller's parameter list."""
 
@@ -199,7 +233,7 @@ class Kwarg(Node):
     value: Expr
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class ControllerCall(Node):
     """A controller by name with keyword parameters: ``lqr(Q = diag(1, 1, 10, 1), R = 1)``.
 
@@ -217,7 +251,7 @@ class ControllerCall(Node):
         return None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Coord(Node):
     """``theta2: pi`` in a state literal."""
 
@@ -225,14 +259,14 @@ class Coord(Node):
     value: Expr
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class StateLiteral(Node):
     """``{theta2: pi}``: coordinates not named are 0."""
 
     coords: tuple[Coord, ...]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class InputBound(Node):
     """``|u| <= 20 rad/s^2``: the bound on one input."""
 
@@ -240,7 +274,7 @@ class InputBound(Node):
     bound: Expr
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class PlantDecl(Node):
     """``plant rotary_pendulum(L1 = 0.452) input |u| <= 20 rate 60 Hz start at down``.
 
@@ -254,7 +288,7 @@ class PlantDecl(Node):
     start: Name | StateLiteral | None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class PointDecl(Node):
     """``point up = {theta2: 0}`` (or a full state vector ``[0, 0, 0, 0]``): a stationary point
     (the checker verifies ``f(x, 0) = 0``)."""
@@ -263,7 +297,7 @@ class PointDecl(Node):
     value: StateLiteral | Expr
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class OrbitDecl(Node):
     """``orbit spin = circling(gamma = 2) around up_down``: a periodic orbit, named with the
     controller that keeps it (Section 6.2) and optionally the point it circles."""
@@ -273,7 +307,7 @@ class OrbitDecl(Node):
     around: Name | None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Duration(Node):
     """``for 2 s``: the span covers the keyword and the value."""
 
@@ -283,14 +317,14 @@ class Duration(Node):
 # ---------------------------------------------------------------- triggers
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class After(Node):
     """``after 2 s``: time elapsed since the atom began."""
 
     duration: Expr
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Compare(Node):
     """``theta2 > 0.5``, ``energy >= 0.98``, ``abs(u) < 1``."""
 
@@ -299,7 +333,7 @@ class Compare(Node):
     right: Expr
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Crosses(Node):
     """``theta2 crosses pi upward``: an angle passing a value, wrapping aware.
 
@@ -311,14 +345,14 @@ class Crosses(Node):
     direction: Literal["upward", "downward"] | None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class InRoa(Node):
     """``in roa(balance)``: the state entered the region of attraction of an atom's controller."""
 
     atom: Name
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Near(Node):
     """``near up within 0.1``: the state within a radius of a point."""
 
@@ -326,21 +360,21 @@ class Near(Node):
     radius: Expr
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class And(Node):
     """``a and b and c``."""
 
     operands: tuple[Trigger, ...]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Or(Node):
     """``a or b or c``."""
 
     operands: tuple[Trigger, ...]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Not(Node):
     """``not a``."""
 
@@ -353,7 +387,7 @@ Trigger = Union[After, Compare, Crosses, InRoa, Near, And, Or, Not]
 # ---------------------------------------------------------------- atoms
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class HoldAtom(Node):
     """``atom settle = hold down with lqr(...) [for T] [until G]``: stay at a point."""
 
@@ -364,7 +398,7 @@ class HoldAtom(Node):
     until: Trigger | None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class MoveAtom(Node):
     """``atom pump = move down -> up with swingup(...) until G``: from one stationary point to
     another (Fig. 2.3), ending on a guard."""
@@ -377,7 +411,7 @@ class MoveAtom(Node):
     until: Trigger | None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class TurnAtom(Node):
     """``atom t = turn 2 times at down with dumbbell(w = 20)``: pulse trains on the damped
     pendulum (Def. 2.3.1/2.3.2) from ``P`` to ``P + 2 pi n``."""
@@ -390,7 +424,7 @@ class TurnAtom(Node):
     until: Trigger | None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class CircleAtom(Node):
     """``atom c = circle spin with circling(gamma = 2) [for T]``: follow a periodic orbit."""
 
@@ -401,7 +435,7 @@ class CircleAtom(Node):
     until: Trigger | None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class AffineAtom(Node):
     """An MDL affine atom ``v = u + K (y - d)`` for ``T`` (Section 2.1), with ``y = h(x)``:
     ``atom a = affine(u = [1, 0], K = [[0, 0], [0, 0]], d = [0, 0], y = (theta1, theta2)) for 2 s``.
@@ -426,7 +460,7 @@ Atom = Union[HoldAtom, MoveAtom, TurnAtom, CircleAtom, AffineAtom]
 # ---------------------------------------------------------------- composition
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class AtomRef(Node):
     """An atom used in a sequence, with an optional per-use duration: ``settle for 2 s``."""
 
@@ -434,7 +468,7 @@ class AtomRef(Node):
     duration: Duration | None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class ChoreoRef(Node):
     """A named choreography used in a sequence (the name of a ``choreography`` declaration)."""
 
@@ -442,7 +476,7 @@ class ChoreoRef(Node):
     duration: Duration | None
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Repeat(Node):
     """``repeat 3 (a, b)`` (``times`` optional), with an optional limit on the whole block."""
 
@@ -454,7 +488,7 @@ class Repeat(Node):
 Item = Union[AtomRef, ChoreoRef, Repeat]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class ChoreographyDecl(Node):
     """``choreography up_and_back = pump, balance for 3 s, drop``."""
 
@@ -462,7 +496,7 @@ class ChoreographyDecl(Node):
     items: tuple[Item, ...]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class RunDecl(Node):
     """``run settle, pump, balance for 10 s``: the string to execute.
 
@@ -478,7 +512,7 @@ Declaration = Union[PlantDecl, PointDecl, OrbitDecl, HoldAtom, MoveAtom, TurnAto
                     AffineAtom, ChoreographyDecl, RunDecl]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False, repr=False)
 class Script:
     """A parsed script: every declaration, in source order, duplicates kept.
 

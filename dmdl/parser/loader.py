@@ -225,9 +225,18 @@ def cached_arrays(kind: str, compute: Callable[[], Sequence[Any]], *inputs: Any)
     except (OSError, ValueError, KeyError, TypeError):
         pass  # absent, unsafe or corrupt: computed below
     out = tuple(np.asarray(a) for a in compute())
-    stored = [[a.dtype.str, list(a.shape), np.ascontiguousarray(a).tobytes().hex()] for a in out]
-    _write_private(path, {"key": key, "arrays": stored}, f".{kind}-")
+    global _ARRAY_WRITES
+    if _ARRAY_WRITES < MAX_ARRAY_WRITES:  # a script of a thousand designs does not fill the disk
+        _ARRAY_WRITES += 1
+        stored = [[a.dtype.str, list(a.shape), np.ascontiguousarray(a).tobytes().hex()] for a in out]
+        _write_private(path, {"key": key, "arrays": stored}, f".{kind}-")
     return tuple(a.copy() for a in out)
+
+
+#: results :func:`cached_arrays` writes at most per process (the designs of any real script; a
+#: generated script with thousands of distinct designs is computed, not kept)
+MAX_ARRAY_WRITES = 128
+_ARRAY_WRITES = 0
 
 
 @functools.lru_cache(maxsize=1)
