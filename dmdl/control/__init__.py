@@ -8,6 +8,8 @@ the law ``u = -b'K x`` (4.4) (:func:`thesis_gain`).
 
 from __future__ import annotations
 
+import sys
+import types
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -103,3 +105,19 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
+
+
+class _Package(types.ModuleType):
+    """Importing the submodule ``dmdl.control.lqr`` binds the package's attribute ``lqr`` to that
+    module; the package's ``lqr`` is the function (as is ``fla``): resolve it on access."""
+
+    def __getattribute__(self, name: str) -> Any:
+        value = super().__getattribute__(name)
+        if name in _SHADOWED and isinstance(value, types.ModuleType):
+            value = getattr(value, name)
+            setattr(self, name, value)
+        return value
+
+
+_SHADOWED = frozenset(n for n, m in _LAZY.items() if m.rsplit(".", 1)[1] == n)
+sys.modules[__name__].__class__ = _Package
