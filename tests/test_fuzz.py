@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import re
 import signal
 import subprocess
@@ -140,7 +141,10 @@ def test_stdout_is_one_json_document_whatever_a_library_prints(tmp_path: Path) -
             "c.check_bytes = noisy\n"
             "from dmdl.cli import main\n"
             f"sys.exit(main(['check', {str(ROOT / 'scripts' / 'swingup.chor')!r}, '--json']))\n")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    # checked afresh: a kept verdict (dmdl.checker.verdicts) would answer without the patched check
+    env = {**os.environ, "DMDL_NO_CACHE": "1"}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT,
+                          env=env)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["ok"] is True
     assert "DLASCL" in proc.stderr

@@ -129,6 +129,7 @@ def fresh_cache(tmp_path, monkeypatch):
     cache.mkdir(mode=0o700)
     monkeypatch.setenv("XDG_CACHE_HOME", str(cache))
     monkeypatch.delenv("DMDL_PARSER_CACHE", raising=False)
+    monkeypatch.setattr(loader, "_ARRAY_WRITES", 0)  # this process's write budget, afresh
     loader.get_fast_table.cache_clear()
     yield cache / "dmdl"
     loader.get_fast_table.cache_clear()
