@@ -20,7 +20,7 @@ import pytest
 from scipy import signal
 
 from dmdl.errors import ParameterError, ShapeError, UnknownNameError
-from dmdl.plants import load, model_class, names
+from dmdl.plants import Plant, load, model_class, names
 
 NAMES = names()
 PARAM_CASES = [(n, k) for n in NAMES for k in model_class(n).defaults]
@@ -155,17 +155,29 @@ def test_linearize_matches_central_differences(name):
         np.testing.assert_allclose(B, Bfd, rtol=1e-6, atol=1e-6 * scale)
 
 
-@pytest.mark.parametrize("name", [n for n in NAMES if model_class(n)._jacobian is not None])
-def test_analytic_jacobian_matches_complex_step(name):
-    """Where a model writes its Jacobian out, it must agree with the complex step of its own f
-    (exact to rounding): this also checks that f is complex-safe."""
-    plant = load(name)
-    x, u = _random_points(plant, np.random.default_rng(11), 5)
-    for xi, ui in zip(x, u):
-        A, B = plant.linearize(xi, ui)
-        Ac, Bc = plant._complex_step(xi, ui)
-        np.testing.assert_allclose(A, Ac, rtol=1e-10, atol=1e-12)
-        np.testing.assert_allclose(B, Bc, rtol=1e-10, atol=1e-12)
+def test_a_plant_that_writes_its_own_jacobian_is_linearised_by_it():
+    """The catalogue's linearisation is the complex step of its one definition (checked against
+    central differences above); a plant that is not in that form may give ``_jacobian``, and
+    then that is what ``linearize`` returns (and the complex step of its ``_f`` agrees)."""
+
+    class Spring(Plant):
+        name = "spring_jac"
+        state_names = ("q", "q_dot")
+        defaults = {"w": 3.0}
+
+        def _f(self, x, u):
+            return np.stack([x[:, 1], -self.params["w"] ** 2 * np.sin(x[:, 0]) + u[:, 0]], axis=1)
+
+        def _jacobian(self, x, u):
+            return np.array([[0.0, 1.0], [-9.0 * np.cos(x[0]), 0.0]]), np.array([[0.0], [1.0]])
+
+    p = Spring()
+    x, u = np.array([0.4, -0.2]), np.array([0.3])
+    A, B = p.linearize(x, u)
+    np.testing.assert_array_equal(A, [[0.0, 1.0], [-9.0 * np.cos(0.4), 0.0]])
+    Ac, Bc = p._complex_step(x, u)
+    np.testing.assert_allclose(A, Ac, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(B, Bc, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", NAMES)
