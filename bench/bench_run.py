@@ -58,11 +58,6 @@ from dmdl.automaton.executor import Executor
 from dmdl.checker import check_file, check_source
 from dmdl.plants.sim import SimBackend
 
-try:  # the compiled hold kernels, where this version of dmdl has them
-    from dmdl.control import _kernels as kernels
-except ImportError:
-    kernels = None
-
 ROOT = Path(__file__).resolve().parents[1]
 # dmdl's tolerances, which the user's solve_ivp is given too
 RTOL = inspect.signature(SimBackend.__init__).parameters["rtol"].default
@@ -272,7 +267,6 @@ def main(argv=None) -> int:
         return 0
     print(f"median of {args.repeat} runs each, side by side; python {sys.version.split()[0]}; "
           f"solve_ivp DOP853 at rtol {RTOL:g}, atol {ATOL:g} (dmdl's)")
-    print(f"compiled hold kernels: {'yes' if kernels is not None else 'no'}")
     print("\nin-process (the run alone: the check and the design are done before the timing)")
     ok1, rt1, r1, b1 = bench("swingup.chor (rotary, 60 Hz)", swingup, "executor", args.repeat)
     ok2, rt2, r2, b2 = bench("double pendulum hold, 60 s", double, "hold", args.repeat)
