@@ -79,7 +79,7 @@ def _box_least_squares(B: FloatArray, r: FloatArray, bound: FloatArray) -> Float
             sol = np.linalg.lstsq(B[:, free], rest, rcond=None)[0]
             if np.any(np.abs(sol) > bound[free] * (1 + 1e-12)):
                 continue  # its least-squares point leaves the face: a smaller face holds the minimum
-            u[free] = sol
+            u[free] = np.clip(sol, -bound[free], bound[free])  # rounding: never beyond the bound
         value = float(np.linalg.norm(B @ u - r))
         if value < best:
             best, best_u = value, u
@@ -94,7 +94,7 @@ def wrap_angle(a: ArrayLike) -> FloatArray:
 
 @dataclass(frozen=True)
 class VerticalLink:
-    """A plant's single vertical link, as the energy swing-up of Section 4.4 sees it.
+    """A plant's single vertical link, as the energy swing-up of Chapter 4 sees it (4.35).
 
     ``angle`` and ``rate`` index the link's angle (0 up, pi down) and angular velocity in the
     state; ``w0sq`` is the square of its natural frequency (the time normalisation of (4.35)), so
