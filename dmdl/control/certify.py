@@ -34,7 +34,6 @@ import json
 import math
 import os
 import stat
-import tempfile
 import time
 from typing import Any, cast
 
@@ -498,6 +497,8 @@ def _store(folder: str, key: str, region: CertifiedRegion) -> None:
     try:
         if os.path.islink(path):
             return
+        import tempfile  # only to write: a warm start reads (and tempfile imports random, shutil...)
+
         fd, tmp = tempfile.mkstemp(prefix=".certify-", suffix=".tmp", dir=folder)
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             json.dump(data, fh)
