@@ -10,7 +10,7 @@ written atomically, never through a symlink.
 
 from __future__ import annotations
 
-__all__ = ["private_cache_directory"]
+__all__ = ["private_cache_directory", "read_private_json"]
 
 import json
 import os
@@ -48,6 +48,19 @@ def private_cache_directory() -> str | None:
         return None
     return folder
 
+
+
+def read_private_json(path: str) -> Any | None:
+    """The JSON in ``path`` if it is a regular file of this user that no one else can write (read
+    without following a symlink), else None: absent, unsafe or corrupt all mean "compute it"."""
+    try:
+        if not _private(path, os.getuid(), kind=stat.S_IFREG, private=False):
+            return None
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+        with os.fdopen(fd, "r", encoding="utf-8") as fh:
+            return json.load(fh)
+    except (OSError, ValueError):
+        return None
 
 
 def _write_private(path: str, data: Any, prefix: str) -> None:

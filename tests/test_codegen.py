@@ -72,7 +72,7 @@ def test_a_user_plant_is_compiled_on_first_use_with_the_bits_of_its_scalar_path(
         x, u = rng.normal(0, 2, 4), rng.normal(0, 1, 1)
         assert sim.integrator.rhs(x, u).tobytes() == plant.rhs()(x, u).tobytes()
         np.testing.assert_allclose(plant.f(x, u), plant.rhs()(x, u), rtol=1e-13, atol=1e-13)
-    # a second process finds the library in the cache instead of compiling again
+    # one library in the private cache, named by its source's hash (later processes reuse it)
     libs = list((tmp_path / "dmdl" / "models").glob("*.so"))
     assert len(libs) == 1
 

@@ -4,7 +4,9 @@
 for a valid script, the :class:`~dmdl.automaton.plan.Plan` the executor runs.
 """
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from dmdl.lazy import lazy_getattr
 
 if TYPE_CHECKING:
     from dmdl.checker.check import (
@@ -17,22 +19,12 @@ if TYPE_CHECKING:
     )
     from dmdl.checker.fragment import check_fragment
 
-_FROM_CHECK = frozenset({"CheckResult", "ScriptFileError", "check_bytes", "check_file", "check_script", "check_source"})
-
-
-def __getattr__(name: str) -> Any:
-    # imported when first asked for: a kept verdict (dmdl.checker.verdicts) answers `dmdl check`
-    # without the checker, and `dmdl check`/`dmdl run` start without the REPL's fragment checker
-    if name in _FROM_CHECK:
-        from dmdl.checker import check
-
-        value = getattr(check, name)
-    elif name == "check_fragment":
-        from dmdl.checker.fragment import check_fragment as value
-    else:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    globals()[name] = value
-    return value
+# imported when first asked for: a kept verdict (dmdl.checker.verdicts) answers `dmdl check`
+# without the checker, and `dmdl check`/`dmdl run` start without the REPL's fragment checker
+_LAZY = {**{name: "dmdl.checker.check" for name in ("CheckResult", "ScriptFileError", "check_bytes", "check_file",
+                                                      "check_script", "check_source")},
+         "check_fragment": "dmdl.checker.fragment"}
+__getattr__ = lazy_getattr(__name__, _LAZY, globals())
 
 
 __all__ = [

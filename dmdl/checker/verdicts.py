@@ -90,7 +90,25 @@ def _file_identity(path: str) -> str:
         return "absent"
 
 
+_INSTALLED: hashlib._Hash | None = None  # the installed files' part of the key, hashed once
+
+
 def _environment_key() -> hashlib._Hash:
+    """A hash of everything but the script and options.  The installed files (dmdl's tree, the
+    libraries' version files) are walked once per process; ``sys.path`` and the environment
+    variables, which a process may change, every time."""
+    global _INSTALLED
+    if _INSTALLED is None:
+        _INSTALLED = _hash_installed()
+    h = _INSTALLED.copy()
+    for entry in sys.path:
+        h.update(f"path {entry}\0{_file_identity(entry or '.')}\n".encode())
+    for var in _ENV:
+        h.update(f"env {var}={os.environ.get(var, '')}\n".encode())
+    return h
+
+
+def _hash_installed() -> hashlib._Hash:
     import importlib.util
 
     h = hashlib.sha256(f"dmdl-verdict {FORMAT}\0{sys.version}\0{sys.platform}\0{sys.executable}\n".encode())
@@ -100,10 +118,6 @@ def _environment_key() -> hashlib._Hash:
         base = os.path.dirname(spec.origin) if spec is not None and spec.origin else ""
         for f in files:
             h.update(f"{package}/{f}\0{_file_identity(os.path.join(base, f)) if base else 'absent'}\n".encode())
-    for entry in sys.path:
-        h.update(f"path {entry}\0{_file_identity(entry or '.')}\n".encode())
-    for var in _ENV:
-        h.update(f"env {var}={os.environ.get(var, '')}\n".encode())
     return h
 
 
@@ -115,16 +129,9 @@ def _key(data: bytes, name: str, options: dict[str, object]) -> str:
 
 
 def _read(path: str) -> dict[str, object] | None:
-    from dmdl.cache import _private
+    from dmdl.cache import read_private_json
 
-    try:
-        if not _private(path, os.getuid(), kind=stat.S_IFREG, private=False):
-            return None
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
-        with os.fdopen(fd, "r", encoding="utf-8") as fh:
-            data = json.load(fh)
-    except (OSError, ValueError):
-        return None
+    data = read_private_json(path)
     return data if isinstance(data, dict) else None
 
 

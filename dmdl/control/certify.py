@@ -33,7 +33,6 @@ import hashlib
 import json
 import math
 import os
-import stat
 import time
 from typing import Any, cast
 
@@ -463,15 +462,10 @@ def _cache_key(plant: Plant, linear: Region, k: FloatArray, point: FloatArray, u
 
 def _load(folder: str, key: str, n: int) -> dict[str, Any] | None:
     """The stored result for ``key``, or None if absent, unsafe or corrupt (then it is recomputed)."""
-    from dmdl.parser.loader import _private
+    from dmdl.cache import read_private_json
 
-    path = os.path.join(folder, f"certify-{key[:40]}.json")
+    data = read_private_json(os.path.join(folder, f"certify-{key[:40]}.json"))
     try:
-        if not _private(path, os.getuid(), kind=stat.S_IFREG, private=False):
-            return None
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
-        with os.fdopen(fd, "r", encoding="utf-8") as fh:
-            data = json.load(fh)
         if not isinstance(data, dict) or data.get("key") != key or data.get("version") != CERTIFY_VERSION:
             return None
         P, M = np.array(data["P"], dtype=float), np.array(data["M"], dtype=float)
@@ -488,30 +482,15 @@ def _load(folder: str, key: str, n: int) -> dict[str, Any] | None:
 
 
 def _store(folder: str, key: str, region: CertifiedRegion) -> None:
-    """Write atomically (a private temporary file, then ``os.replace``); failures are ignored."""
+    """Keep the region (written atomically and privately by :func:`dmdl.cache._write_private`;
+    failures are ignored: it is then certified again)."""
+    from dmdl.cache import _write_private
+
     path = os.path.join(folder, f"certify-{key[:40]}.json")
     data = {"version": CERTIFY_VERSION, "key": key, "P": region.P.tolist(), "M": region.M.tolist(),
             "c": region.c, "quotient": region.quotient, "n_samples": region.n_samples,
             "certificate": region.certificate}
-    tmp = None
-    try:
-        if os.path.islink(path):
-            return
-        import tempfile  # only to write: a warm start reads (and tempfile imports random, shutil...)
-
-        fd, tmp = tempfile.mkstemp(prefix=".certify-", suffix=".tmp", dir=folder)
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh)
-        os.replace(tmp, path)
-        tmp = None
-    except (OSError, TypeError, ValueError):
-        pass
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
+    _write_private(path, data, ".certify-")
 
 
 # ---------------------------------------------------------------------------------------------

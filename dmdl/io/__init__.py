@@ -9,7 +9,9 @@ from __future__ import annotations
 
 __all__ = ["RigBackend", "open_transport", "RunLog", "open_log"]
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from dmdl.lazy import lazy_getattr
 
 if TYPE_CHECKING:
     from dmdl.io.log import RunLog, open_log
@@ -21,12 +23,4 @@ _LAZY = {"RunLog": "dmdl.io.log", "open_log": "dmdl.io.log", "RigBackend": "dmdl
          "open_transport": "dmdl.io.transport"}
 
 
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'dmdl.io' has no attribute {name!r}")
-    import importlib
-
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_getattr(__name__, _LAZY, globals())

@@ -21,7 +21,6 @@ __all__ = ["grammar_text", "get_parser", "get_builder", "get_fast_table", "parse
 import functools
 import hashlib
 import importlib.util
-import json
 import os
 import re
 import stat
@@ -30,7 +29,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from dmdl.cache import _private, _write_private, private_cache_directory
+from dmdl.cache import _private, _write_private, private_cache_directory, read_private_json
 from dmdl.parser.transform import AstBuilder, register_token_type
 
 if TYPE_CHECKING:
@@ -214,16 +213,13 @@ def cached_arrays(kind: str, compute: Callable[[], Sequence[Any]], *inputs: Any)
         h.update(a.tobytes())
     key = h.hexdigest()
     path = os.path.join(folder, f"{kind}-{key[:40]}.json")
+    data = read_private_json(path)
     try:
-        if _private(path, os.getuid(), kind=stat.S_IFREG, private=False):
-            fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
-            with os.fdopen(fd, "r", encoding="utf-8") as fh:
-                data = json.load(fh)
-            if isinstance(data, dict) and data.get("key") == key:
-                return tuple(np.frombuffer(bytes.fromhex(raw), dtype=np.dtype(dt)).reshape(shape).copy()
-                             for dt, shape, raw in data["arrays"])
-    except (OSError, ValueError, KeyError, TypeError):
-        pass  # absent, unsafe or corrupt: computed below
+        if isinstance(data, dict) and data.get("key") == key:
+            return tuple(np.frombuffer(bytes.fromhex(raw), dtype=np.dtype(dt)).reshape(shape).copy()
+                         for dt, shape, raw in data["arrays"])
+    except (ValueError, KeyError, TypeError):
+        pass  # corrupt: computed below
     out = tuple(np.asarray(a) for a in compute())
     global _ARRAY_WRITES
     if _ARRAY_WRITES < MAX_ARRAY_WRITES:  # a script of a thousand designs does not fill the disk
@@ -270,12 +266,7 @@ def _load_table(path: str) -> dict[str, Any] | None:
     """The cached table at ``path``, or None if absent, unsafe, corrupt or of another grammar."""
     from dmdl.parser.fast import TABLE_FORMAT
 
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
-        with os.fdopen(fd, "r", encoding="utf-8") as fh:
-            data = json.load(fh)
-    except (OSError, ValueError):
-        return None
+    data = read_private_json(path)
     if (not isinstance(data, dict) or data.get("format") != TABLE_FORMAT or data.get("grammar") != _table_key()
             or data.get("lark") != lark_version() or not isinstance(data.get("states"), dict)
             or not isinstance(data.get("rules"), list)):

@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dmdl.errors import ParameterError, ShapeError, UnknownNameError
+from dmdl.plants.model import NUMPY_MATH, SCALAR_MATH
 
 FloatArray = NDArray[np.float64]
 
@@ -167,6 +168,10 @@ class Plant:
         consts = self.constants()
         self._kvalues: tuple[float, ...] = tuple(float(v) for v in consts.values())
         self._k = SimpleNamespace(**dict(zip(consts, self._kvalues)))
+        # the scalar path runs the equations, unless a subclass gave its own batch _f (decided
+        # once here: _f1 is the Python integrator's hot path)
+        eqs = type(self).equations
+        self._scalar_equations: Callable[..., Any] | None = None if eqs is None or "_f" in _overrides(type(self)) else eqs
         self._eq: dict[str, FloatArray] = {k: np.asarray(v, dtype=float) for k, v in self._equilibria().items()}
 
     # -- what a model provides -------------------------------------------------------------
@@ -188,8 +193,6 @@ class Plant:
         eqs = type(self).equations
         if eqs is None:
             raise NotImplementedError(f"{type(self).__name__} must define equations (or _f)")
-        from dmdl.plants.model import NUMPY_MATH
-
         out = eqs(list(x.T), list(u.T), self._k, NUMPY_MATH)
         N = x.shape[0]
         return np.stack([np.broadcast_to(o, (N,)) for o in out], axis=1)
@@ -216,11 +219,9 @@ class Plant:
         ``equations`` with Python floats and :mod:`math`, several times faster than the batched
         numpy path for the small states of the thesis, and the same bits as the compiled path.
         """
-        eqs = type(self).equations
-        if eqs is None or "_f" in _overrides(type(self)):
+        eqs = self._scalar_equations
+        if eqs is None:
             return self._f(x[None, :], u[None, :])[0]
-        from dmdl.plants.model import SCALAR_MATH
-
         return np.array(eqs(x.tolist(), u.tolist(), self._k, SCALAR_MATH), dtype=float)
 
     # -- sizes and names -------------------------------------------------------------------
