@@ -34,6 +34,12 @@ COMMANDS: dict[str, str] = {
     "run": "dmdl.cli.run",
     "repl": "dmdl.cli.repl",
     "rig-emulator": "dmdl.cli.rig_emulator",
+    "verify": "dmdl.cli.verify",
+    "sweep": "dmdl.cli.sweep",
+    "identify": "dmdl.cli.identify",
+    "plot": "dmdl.cli.plot",
+    "animate": "dmdl.cli.animate",
+    "roa": "dmdl.cli.roa",
 }
 
 # The one-line help of each command, as its module's add_parser gives it: `dmdl --help` lists
@@ -46,6 +52,12 @@ SUMMARIES: dict[str, str] = {
     "run": "run a choreography on the simulated plant or a rig",
     "repl": "type choreography fragments while the plant keeps running",
     "rig-emulator": "pretend to be a pendulum rig on a pseudo-terminal or TCP port (for dmdl run --device)",
+    "verify": "run a choreography from many perturbed starts at once: a statistical verdict",
+    "sweep": "the verdict of dmdl verify for every cell of a grid of parameters",
+    "identify": "fit a link's natural frequency and damping from a logged free swing",
+    "plot": "draw the figure of dmdl run --plot from a saved log",
+    "animate": "draw a saved log as an animation (GIF or MP4)",
+    "roa": "draw a hold's certified region and its linear L on a 2-D slice",
 }
 
 EPILOG = """\
