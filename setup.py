@@ -4,7 +4,8 @@ One small C extension (plain CPython API, no build dependency beyond a C compile
 
 - ``dmdl.plants._native``: the simulated plant's integrator (DOP853) with the models' vector
   fields in C (``_models.h``, generated from the models' one definition by
-  ``python -m dmdl.plants.codegen``), one call per control sample.
+  ``python -m dmdl.plants.codegen``), one call per control sample.  Two sources: the integrator
+  core in plain C (``dop853.c``, no Python API) and the thin CPython binding (``_native.c``).
 
 It is ``optional=True``: without a C compiler the install still succeeds and dmdl uses the
 pure-Python code it mirrors (also selected at run time with ``DMDL_NATIVE=0``).
@@ -17,7 +18,9 @@ from setuptools import Extension, setup
 _FLAGS = ["-O2", "-ffp-contract=off"]
 
 setup(ext_modules=[
+    # dop853.c: the integrator core (plain C); _native.c: its CPython binding;
     # _models.h: the catalogue's vector fields, generated from the models' equations
-    Extension("dmdl.plants._native", ["dmdl/plants/_native.c"], depends=["dmdl/plants/_models.h"], optional=True,
+    Extension("dmdl.plants._native", ["dmdl/plants/_native.c", "dmdl/plants/dop853.c"],
+              depends=["dmdl/plants/dop853.h", "dmdl/plants/_models.h"], optional=True,
               extra_compile_args=_FLAGS),
 ])
