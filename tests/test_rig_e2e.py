@@ -91,8 +91,15 @@ def event_times(emu: RigEmulator, text: str) -> list[float]:
 
 
 @pytest.fixture
-def rig() -> Iterator:
-    """A factory of started emulators (the thesis link at 60 Hz unless told), stopped at teardown."""
+def rig(request, tmp_path) -> Iterator:
+    """A factory of started emulators (the thesis link at 60 Hz unless told), stopped at teardown.
+    Parametrised (indirectly) with "firmware": of boards running the reference firmware on simavr
+    (firmware/build/simrig, read through tests/test_firmware_sim.py's SimRig)."""
+    if getattr(request, "param", "emulator") == "firmware":
+        from test_firmware_sim import firmware_rigs
+
+        yield from firmware_rigs(tmp_path)
+        return
     made: list[RigEmulator] = []
 
     def make(**kw) -> RigEmulator:
@@ -281,6 +288,7 @@ def test_two_percent_of_bytes_dropped_succeeds_or_stops_safely(rig, tmp_path, di
         assert len(rows) == s["samples"] and np.max(np.abs(col(rows, "u"))) <= U_MAX
 
 
+@pytest.mark.parametrize("rig", ["emulator", "firmware"], indirect=True)
 def test_stall_disarms_within_three_periods_and_exits_3(rig, tmp_path):
     emu = rig()
     log = tmp_path / "stall.csv"
@@ -315,6 +323,7 @@ def test_stall_disarms_within_three_periods_and_exits_3(rig, tmp_path):
     assert s["fault"]["t"] > 2.5
 
 
+@pytest.mark.parametrize("rig", ["emulator", "firmware"], indirect=True)
 def test_hangup_is_a_clean_fault_with_exit_3(rig, tmp_path):
     emu = rig()
     log = tmp_path / "hangup.csv"
@@ -338,6 +347,7 @@ def test_hangup_is_a_clean_fault_with_exit_3(rig, tmp_path):
     assert emu.wait_for_event("watchdog", timeout=1.0) and not emu.armed
 
 
+@pytest.mark.parametrize("rig", ["emulator", "firmware"], indirect=True)
 def test_sigint_disarms_and_exits_130(rig, tmp_path):
     emu = rig()
     log = tmp_path / "sigint.csv"

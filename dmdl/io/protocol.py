@@ -30,6 +30,7 @@ __all__ = [
     "FAULT_WATCHDOG",
     "FAULT_LIMIT",
     "FAULT_FRAME_ERRORS",
+    "FAULT_ESTOP",
     "FAULT_NAMES",
     "DEFAULT_WATCHDOG_MS",
     "MAX_NAME",
@@ -92,16 +93,19 @@ STATUS_WATCHDOG = 0x04
 FAULT_WATCHDOG = 1
 FAULT_LIMIT = 2
 FAULT_FRAME_ERRORS = 3
+FAULT_ESTOP = 4
 
 FAULT_NAMES: dict[int, str] = {
     FAULT_WATCHDOG: "watchdog",
     FAULT_LIMIT: "limit",
     FAULT_FRAME_ERRORS: "host frame errors",
+    FAULT_ESTOP: "e-stop",
 }
 _FAULT_TEXT: dict[int, str] = {
     FAULT_WATCHDOG: "armed and no valid COMMAND within the device's watchdog time; the device disarmed itself",
     FAULT_LIMIT: "motor angle or velocity outside the board's safe range; the device disarmed itself",
     FAULT_FRAME_ERRORS: "the device received bad frames from the host",
+    FAULT_ESTOP: "the board's e-stop input is asserted; the device stopped the motor at once and disarmed itself",
 }
 
 DEFAULT_WATCHDOG_MS = 100
@@ -291,7 +295,7 @@ class Ack:
 
 @dataclass(frozen=True)
 class Fault:
-    """FAULT (0x84): ``code`` 1 watchdog, 2 limit, 3 host frame errors; ``detail`` per code
+    """FAULT (0x84): ``code`` 1 watchdog, 2 limit, 3 host frame errors, 4 e-stop; ``detail`` per code
     (for code 3 the count of bad frames since the last FAULT, saturating at 255)."""
 
     code: int
@@ -305,7 +309,7 @@ class Fault:
 
     def describe(self) -> str:
         """A sentence for logs and errors."""
-        text = _FAULT_TEXT.get(self.code, "a fault code this host does not know (protocol v1 defines 1 to 3)")
+        text = _FAULT_TEXT.get(self.code, "a fault code this host does not know (protocol v1 defines 1 to 4)")
         return f"FAULT {self.code} ({self.name}, detail {self.detail}): {text}"
 
     def payload(self) -> bytes:
