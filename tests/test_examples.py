@@ -259,12 +259,32 @@ def _is_dmdl(text: str) -> bool:
     return bool(re.search(r"(^|\|\s*)dmdl\s", text + " "))
 
 
+_OUTPUT_OPTS = ("--log", "--plot", "--dot", "--animate", "-o", "--output")
+
+
+def _words(text: str) -> list[str]:
+    try:
+        return shlex.split(text)
+    except ValueError:
+        return text.split()
+
+
+def _outputs(text: str) -> list[str]:
+    """The files a command writes: the values of its --log, --plot, --dot, --animate, -o."""
+    words = _words(text)
+    return [words[i + 1] for i, w in enumerate(words[:-1]) if w in _OUTPUT_OPTS]
+
+
 def group_commands(cmds: list[Cmd], prefix: str) -> list[Case]:
     """One case per command; an emulator with the commands that use it; ``echo``/``head`` of a
-    transcript with the command before them."""
+    transcript with the command before them; a command that reads a file an earlier command
+    writes (``dmdl identify swing.jsonl`` after ``dmdl run ... --log swing.jsonl``) with that
+    command, in its scratch directory."""
     cases: list[Case] = []
     emulator: Case | None = None
+    written: dict[str, Case] = {}  # a file an earlier command writes (--log, -o...) -> its case
     for c in cmds:
+        reads = [w for w in _words(c.text) if w in written and w not in _outputs(c.text)]
         if _is_emulator(c.text):
             emulator = Case("", "commands", [c])
             cases.append(emulator)
@@ -272,8 +292,13 @@ def group_commands(cmds: list[Cmd], prefix: str) -> list[Case]:
             emulator.cmds.append(c)
         elif not _is_dmdl(c.text) and cases:
             cases[-1].cmds.append(c)  # `$ echo $?`, `$ head -3 run.csv`: about the command before
+        elif reads:
+            written[reads[0]].cmds.append(c)  # `dmdl plot run.csv`: in the scratch that has run.csv
         else:
             cases.append(Case("", "commands", [c]))
+        owner = next(k for k in reversed(cases) if c in k.cmds)
+        for f in _outputs(c.text):
+            written[f] = owner
     for case in cases:
         dmdl_cmds = [c for c in case.cmds if _is_dmdl(c.text)]
         case.id = f"{prefix}:{dmdl_cmds[0].where.rsplit(':', 1)[-1]} " + " + ".join(c.text for c in dmdl_cmds)
