@@ -1,7 +1,24 @@
 """Run logs: CSV (one row per control sample) and JSON lines (rows and transitions).
 
 Every row is flushed as it is written, so a run killed at any point (even by SIGKILL) leaves
-a log that parses, with every sample before the kill.
+a log that parses, with every sample before the kill (a kill mid-write can leave the last line
+cut short; :func:`dmdl.io.logread.read_log` drops it and says so).
+
+**The run record.**  A JSON-lines log begins with one record that says which run made it::
+
+    {"type": "run", "dmdl": "0.1.0", "format": 1, "plant": "rotary_pendulum",
+     "params": {"g": 9.81, ...}, "u_max": [20.0], "rate_hz": 60.0,
+     "script": "/abs/path/swingup.chor", "script_sha256": "...", "backend": "simulated",
+     "states": ["theta1", ...], "inputs": ["u"], "started": "2026-12-19T20:55:59Z"}
+
+written before the first sample, so a killed run keeps it too.  A CSV log stays plain CSV: its
+first line is the header ``t,j,mode,atom,u,<states>`` and every other line is a sample, so
+``csv.DictReader``, pandas and spreadsheets read it unchanged (a comment line or a trailer would
+be a bogus row to all of them).  It does not record its run: the reader infers the plant from
+the state names, and where two plants share them (the rotary and the cart pendulum) from which
+model's dynamics the logged samples follow (:func:`dmdl.io.logread.infer_plant`); give the
+script (``--script``) or log to ``.jsonl`` when the run's bound, parameters and regions matter.
+Logs written before the run record existed read the same way.
 
 A log has a size limit (:data:`DEFAULT_MAX_BYTES`, 1 GiB: about 40 hours of a 60 Hz run in
 CSV); when the next record would pass it, logging stops there, the run goes on, and
@@ -12,12 +29,13 @@ faults and stops the plant safely, and the log keeps every row written before.
 
 from __future__ import annotations
 
-__all__ = ["RunLog", "open_log", "LogError", "DEFAULT_MAX_BYTES"]
+__all__ = ["RunLog", "open_log", "run_record", "LogError", "DEFAULT_MAX_BYTES", "LOG_FORMAT"]
 
 import csv
 import json
 import math
 import os
+import stat
 from pathlib import Path
 from typing import IO, Any
 
@@ -31,6 +49,60 @@ class LogError(DmdlError, OSError):
 
 DEFAULT_MAX_BYTES = 1 << 30
 """The default size limit of a log (1 GiB)."""
+
+LOG_FORMAT = 1
+"""The version of the JSON-lines run record (its ``"format"`` field)."""
+
+
+def run_record(plan: Any, *, script: str | os.PathLike | None = None, backend: str = "simulated") -> dict[str, Any]:
+    """The run record of a log (see the module doc) for a checked plan.
+
+    ``script`` is the script's path (recorded absolute, with the SHA-256 of its text so that a
+    reader can tell when it changed since); ``backend`` is "simulated" or "rig".
+    """
+    import datetime
+    import hashlib
+
+    from dmdl import __version__
+
+    plant = plan.plant
+    rec: dict[str, Any] = {
+        "type": "run", "dmdl": __version__, "format": LOG_FORMAT, "plant": plant.name,
+        "params": {k: float(v) for k, v in plant.params.items()},
+        "u_max": [float(v) for v in plan.u_max], "rate_hz": float(plan.rate_hz),
+    }
+    if script is not None:
+        path = Path(script)
+        rec["script"] = str(path.resolve())
+        try:
+            rec["script_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+        except OSError:
+            pass
+    rec["backend"] = backend
+    rec["started"] = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    return rec
+
+
+def _is_own_jsonl(path: Path) -> bool:
+    """An existing regular file whose first line is a dmdl run record (outputs.py knows the
+    other first records of a JSON-lines log, not this one)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+    except OSError:
+        return False
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return False
+        head = os.read(fd, 1 << 16)
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+    try:
+        rec = json.loads(head.split(b"\n", 1)[0])
+    except ValueError:
+        return False
+    return isinstance(rec, dict) and rec.get("type") == "run" and "dmdl" in rec
 
 
 class _Counting:
@@ -52,11 +124,13 @@ class RunLog:
     """Writes ``t,j,mode,atom,u,<states>`` rows (``u1,u2,...`` for several inputs).
 
     ``max_bytes`` is the size limit (characters, which are bytes: the log is ASCII but for
-    mode names); ``truncated_at`` is the run time at which it was reached, or None.
+    mode names); ``truncated_at`` is the run time at which it was reached, or None.  ``run``
+    is the run record (:func:`run_record`) a JSON-lines log begins with; without it the record
+    says only the dmdl version and the columns.  A CSV log carries no record (module doc).
     """
 
     def __init__(self, path: str | os.PathLike, state_names: list[str], input_names: list[str],
-                 *, max_bytes: int = DEFAULT_MAX_BYTES, force: bool = False):
+                 *, max_bytes: int = DEFAULT_MAX_BYTES, force: bool = False, run: dict[str, Any] | None = None):
         self.path = Path(path)
         if not max_bytes > 0:
             raise LogError(f"log {self.path}: the size limit must be positive, got {max_bytes!r}")
@@ -69,13 +143,23 @@ class RunLog:
         self.u_cols = ["u"] if len(input_names) == 1 else [f"u{i + 1}" for i in range(len(input_names))]
         self.state_names = list(state_names)
         # no overwriting a file that is not a dmdl log, no writing through a symlink (outputs.py)
-        self._fh: IO[str] = open_output(self.path, "log", force=force)
+        # (a JSON-lines log dmdl wrote begins with its run record: it is a previous log too)
+        own = self.kind == "jsonl" and not force and _is_own_jsonl(self.path)
+        self._fh: IO[str] = open_output(self.path, "log", force=force or own)
         self._out = _Counting(self._fh)
         self.rows = 0
         self._t_last = 0.0
         if self.kind == "csv":
             self._csv = csv.writer(self._out)  # type: ignore[arg-type]  # any object with write()
             self._write(lambda: self._csv.writerow(["t", "j", "mode", "atom", *self.u_cols, *self.state_names]))
+        else:
+            from dmdl import __version__
+
+            rec: dict[str, Any] = {"type": "run", "dmdl": __version__, "format": LOG_FORMAT}
+            rec.update({k: v for k, v in (run or {}).items() if k not in ("type", "states", "inputs")})
+            rec["states"], rec["inputs"] = self.state_names, self.u_cols
+            line = json.dumps(rec, allow_nan=False) + "\n"
+            self._write(lambda: self._out.write(line))
 
     @property
     def bytes_written(self) -> int:
@@ -144,5 +228,8 @@ class RunLog:
 
 
 def open_log(path: str | os.PathLike | None, state_names: list[str], input_names: list[str],
-             *, max_bytes: int = DEFAULT_MAX_BYTES, force: bool = False) -> RunLog | None:
-    return None if path is None else RunLog(path, state_names, input_names, max_bytes=max_bytes, force=force)
+             *, max_bytes: int = DEFAULT_MAX_BYTES, force: bool = False,
+             run: dict[str, Any] | None = None) -> RunLog | None:
+    """A :class:`RunLog` at ``path``, or None when ``path`` is None."""
+    return None if path is None else RunLog(path, state_names, input_names, max_bytes=max_bytes, force=force,
+                                            run=run)
