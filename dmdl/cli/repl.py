@@ -65,6 +65,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="calibration offset of a link encoder for --device: theta2=0.013 (rad) or "
                         "theta2=0.7deg; repeat for theta3 (default 0: zero is upright)")
     p.add_argument("--json", action="store_true", help="print one JSON object per input line")
+    from dmdl.view.live import add_view_arguments
+
+    add_view_arguments(p, wait=False)  # --view, --view-port, --view-linger (docs/view.md)
     p.set_defaults(handler=run)
     return p
 
@@ -104,6 +107,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"dmdl repl: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
+    view = None
+    if args.view:  # the live view: the session's executor also publishes to the page
+        from dmdl.automaton.history import Tee
+        from dmdl.view.live import LiveView
+
+        view = LiveView.open(session.plan, script=str(args.script), port=args.view_port, kind="repl",
+                             prog="dmdl repl")
+        if view is not None:
+            session.ex.observer = Tee(session.ex.observer, view.publisher)
+
     def on_term(*_: Any) -> None:
         raise _Terminate()
 
@@ -135,6 +148,9 @@ def run(args: argparse.Namespace) -> int:
         if faults:
             msg += f"; {plural(faults, 'fault')} during the session (the plant was made safe each time)"
         print(msg, file=info, flush=True)
+        if view is not None:
+            view.finish(summary={"status": "closed", "duration_s": session.ex.t, "message": msg})
+            view.close(args.view_linger)
     if status == EXIT_OK and session.faults:
         status = EXIT_FAULT
     return status
