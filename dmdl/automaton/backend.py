@@ -165,7 +165,11 @@ def open_backend(
     baud: int = 115200,
     offsets: Sequence[str] = (),
     noise: float = 0.0,
-    seed: int | None = None,
+    seed: Any = None,
+    plant: Plant | None = None,
+    quantize_bits: int | None = None,
+    delay_samples: int = 0,
+    u_max: float | None = None,
 ) -> Backend:
     """The backend for ``device``, ready to :meth:`~Backend.start`: the one place a backend is chosen.
 
@@ -177,7 +181,11 @@ def open_backend(
     plan : the checked plan: its plant, rate and input bound.
     baud : the serial speed of a rig's link.
     offsets : a rig's calibration, ``NAME=ANGLE`` texts (:func:`dmdl.io.rig.parse_offsets`).
-    noise, seed : the simulation's measurement noise and its seed (not used on a rig).
+    noise, seed : the simulation's measurement noise and its seed or generator (not used on a rig).
+    plant, quantize_bits, delay_samples, u_max : the simulation's conditions (``dmdl verify``'s,
+        simulation only): the simulated plant when it differs from the plan's (perturbed
+        parameters), a resolver's bits, samples of input delay, an actuator bound tighter than
+        the script's.
 
     A rig is opened here (HELLO/INFO, checked against the plan, nothing armed), so a link that
     does not answer or a board that does not fit the script is an error before anything moves.
@@ -196,7 +204,14 @@ def open_backend(
             raise ParameterError("calibration offsets are for a rig's encoders: they need a device")
         from dmdl.plants.sim import SimBackend
 
-        return SimBackend(plan.plant, plan.rate_hz, u_max=plan.u_max, noise=noise, seed=seed)
+        import numpy as np
+
+        bound = plan.u_max if u_max is None else np.minimum(plan.u_max, u_max)
+        return SimBackend(plant or plan.plant, plan.rate_hz, u_max=bound, noise=noise, seed=seed,
+                          quantize_bits=quantize_bits, delay_samples=delay_samples)
+    if plant is not None or quantize_bits is not None or delay_samples or u_max is not None:
+        raise ParameterError("--sample, --param, --delay, --quantize and --u-max are conditions of the simulated "
+                             "plant: not with --device")
     from dmdl.io.rig import RigBackend, parse_offsets
 
     rig = RigBackend(device, plan.plant, baud=baud, rate_hz=plan.rate_hz, u_max=float(plan.u_max[0]),

@@ -28,6 +28,7 @@ examples:
   dmdl run scripts/swingup.chor --json --log run.csv --plot run.png
   dmdl run scripts/turns.chor --until 5          stop after 5 s of plant time (exit 4, cut)
   dmdl run scripts/swingup.chor --realtime       pace the simulation by the wall clock
+  dmdl run scripts/torus.chor --view --until 2 --view-linger 0   a live view in the browser, URL on stderr (exit 4, cut)
   dmdl run scripts/rig_swingup.chor --device /dev/ttyUSB0
   dmdl run scripts/rig_swingup.chor --device "emu://rotary_pendulum?link=thesis&rate=60"   the emulated rig, in process
 
@@ -54,8 +55,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--plot", type=Path, metavar="PATH",
                    help="draw states, input, modes and the phase portrait to PATH (.png, .svg, .pdf...; a name "
                         "without a suffix gets .png, as with matplotlib); needs the plot extra, checked before the run")
+    p.add_argument("--animate", type=Path, metavar="PATH",
+                   help="draw the run as an animation to PATH (.gif, or .mp4 with ffmpeg on PATH; docs/plots.md); "
+                        "needs the plot extra, checked before the run")
     p.add_argument("--force", action="store_true",
-                   help="let --log and --plot replace a file that is not a log or plot dmdl wrote (never a symlink)")
+                   help="let --log, --plot and --animate replace a file that is not one dmdl wrote (never a symlink)")
     p.add_argument("--log-limit", type=_size, default=None, metavar="SIZE",
                    help="stop logging (not the run) when the log reaches SIZE: 500M, 2G, 100k (default 1G)")
     p.add_argument("--until", type=float, metavar="SECONDS", help="stop after this much plant time")
@@ -72,6 +76,15 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--offset", action="append", default=[], metavar="LINK=ANGLE",
                    help="calibration offset of a link encoder for --device, subtracted from its angle: "
                         "theta2=0.013 (rad) or theta2=0.7deg; repeat for theta3 (default 0: zero is upright)")
+    # the conditions of `dmdl verify` (simulation only); with --sample K, its sample K replayed
+    p.add_argument("--sample", type=int, default=None, metavar="K",
+                   help="replay sample K of `dmdl verify` with the same --seed and flags (docs/verify.md)")
+    from dmdl.cli.verify import add_perturbation_arguments
+
+    add_perturbation_arguments(p, noise=False)  # --perturb, --param, --delay, --quantize, --u-max
+    from dmdl.view.live import add_view_arguments
+
+    add_view_arguments(p)  # --view, --view-port, --view-linger, --view-wait (docs/view.md)
     p.set_defaults(handler=run)
     return p
 
@@ -154,7 +167,7 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
     from dmdl.checker import ScriptFileError, check_file, verdicts
     from dmdl.cli.display import make_observer
     from dmdl.errors import DmdlError
-    from dmdl.io.log import open_log
+    from dmdl.io.log import open_log, run_record
     from dmdl.plants.sim import SimBackend
 
     if args.until is not None and not args.until > 0:
@@ -174,9 +187,19 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
         except DmdlError as exc:
             print(f"dmdl run: error: --plot: {exc}", file=sys.stderr)
             return EXIT_USAGE
+    animate_file = None
+    if args.animate is not None:
+        # as --plot: the format, the tool it needs (ffmpeg for .mp4) and the place, before the run
+        from dmdl.automaton.animate import animation_path
+
+        try:
+            animate_file = animation_path(args.animate, force=args.force)
+        except DmdlError as exc:
+            print(f"dmdl run: error: --animate: {exc}", file=sys.stderr)
+            return EXIT_USAGE
     try:
         # a rig's command delay (one sample) is part of what the holds are verified on
-        delay = device_capabilities(args.device).input_delay_samples
+        delay = max(device_capabilities(args.device).input_delay_samples, max(0, args.delay))
         # the checker's nominal simulation is skipped when a kept verdict of this exact script
         # and code already passed it (dmdl.checker.verdicts); everything else is checked again
         data = verdicts.read_script(args.script)
@@ -204,29 +227,51 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
     if args.offset and args.device is None:
         print("dmdl run: error: --offset calibrates a rig's encoders: it needs --device", file=sys.stderr)
         return EXIT_USAGE
+    try:
+        from dmdl.cli.verify import simulation_conditions
+
+        # --sample K: the start, plant and noise stream of `dmdl verify`'s sample K
+        sim = simulation_conditions(args, plan)
+    except DmdlError as exc:
+        print(f"dmdl run: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     backend = None
     try:
-        backend = open_backend(args.device, plan, baud=args.baud, offsets=args.offset, noise=args.noise,
-                               seed=args.seed)
+        backend = open_backend(args.device, plan, baud=args.baud, offsets=args.offset,
+                               **{"noise": args.noise, "seed": args.seed, **sim})
         log = open_log(args.log, list(plant.state_names), list(plant.input_names), force=args.force,
-                       **({"max_bytes": args.log_limit} if args.log_limit else {}))
+                       **({"max_bytes": args.log_limit} if args.log_limit else {}),
+                       run=run_record(plan, script=args.script, backend=backend.capabilities.kind))
     except DmdlError as exc:
         print(f"dmdl run: error: {exc}", file=sys.stderr)
         if backend is not None:
             backend.stop()  # a rig opened, then the log failed: DISARM (nothing was armed) and close
         return EXIT_USAGE
+    view = None
+    if args.view:  # the live view in the browser: it implies --realtime (docs/view.md)
+        from dmdl.view.live import LiveView
+
+        view = LiveView.open(plan, script=str(args.script), port=args.view_port, prog="dmdl run")
+        if view is not None and not view.wait(args.view_wait):
+            view.close()  # Ctrl-C while waiting for a page: nothing was run
+            backend.stop()
+            if log is not None:
+                log.close()
+            return EXIT_INTERRUPTED
     caps = backend.capabilities
     stream = sys.stderr if args.json else sys.stdout
     display = make_observer(stream, list(plant.state_names), plan.nominal_duration(), plan.u_max,
                             link=backend.link_stats if caps.link else None)
-    history = History() if plot_file is not None else None
+    history = History() if plot_file is not None or animate_file is not None else None
     observer = Tee(display, history) if history else display
+    if view is not None:
+        observer = Tee(observer, view.publisher)
     # SIGTERM stops safely too, like Ctrl-C
     old = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     res: RunResult | None = None
     try:
         res = Executor(plan, backend, log=log, observer=observer, until=args.until,
-                       continuous=args.continuous, realtime=args.realtime).run()
+                       continuous=args.continuous, realtime=args.realtime or view is not None).run()
     finally:
         signal.signal(signal.SIGTERM, old)
         close = getattr(display, "close", None)
@@ -236,6 +281,8 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
     if isinstance(backend, SimBackend):
         # which integrator simulated the run: "native" (compiled) or "python" (no C build, DMDL_NATIVE=0)
         res.extra["integrator"] = backend.integrator_kind
+    if view is not None:
+        res.extra["view"] = view.finish(res)  # frames sent and dropped; the page shows the end
     if log is not None:
         res.extra["log"] = {"path": str(args.log), "rows": log.rows, "bytes": log.bytes_written,
                             "truncated_at": log.truncated_at}
@@ -250,6 +297,18 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
             plot_file = None
             if code == EXIT_OK:
                 code = EXIT_USAGE
+    if animate_file is not None and history is not None:
+        try:
+            from dmdl.automaton.animate import animate_run
+
+            info = animate_run(history, plan, animate_file, res, force=args.force)
+            animate_file = info.path
+            res.extra["animation"] = {"path": str(info.path), "frames": info.frames, "bytes": info.bytes}
+        except DmdlError as exc:
+            print(f"dmdl run: error: {exc}", file=sys.stderr)
+            animate_file = None
+            if code == EXIT_OK:
+                code = EXIT_USAGE
     if args.json:
         print(json.dumps(res.to_dict(), indent=2), file=json_out)
     else:
@@ -258,8 +317,12 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
             print(f"  log: {args.log}", file=stream)
         if plot_file is not None:
             print(f"  plot: {plot_file}", file=stream)
+        if animate_file is not None:
+            print(f"  animation: {animate_file}", file=stream)
     if log is not None and log.truncated_at is not None:
         print(f"dmdl run: warning: the log {args.log} reached its limit of {log.max_bytes:,} bytes at "
               f"t = {log.truncated_at:.3f} s; the rest of the run was not logged (--log-limit SIZE to change it)",
               file=sys.stderr)
+    if view is not None:
+        view.close(args.view_linger)  # the page stays up this long (Ctrl-C ends it; the code stays)
     return code

@@ -13,7 +13,7 @@ mode transitions, with ``phase_reason`` as the guard's description.
 
 from __future__ import annotations
 
-__all__ = ["Controller", "LinearFeedback", "wrapped_error"]
+__all__ = ["Controller", "LinearFeedback", "BatchController", "wrapped_error"]
 
 import math
 
@@ -76,6 +76,56 @@ class Controller:
         """True when an open-loop train has run its natural length."""
         return self.duration is not None and float(t) - self._t0 >= self.duration - 1e-12
 
+    def batch(self, size: int) -> BatchController | None:
+        """This law for ``size`` trajectories at once (the batch engine, ``dmdl verify``), or
+        None when it has no vectorised form: the engine then runs one copy per trajectory.
+
+        An override returns its vectorised form only for its own class (``type(self) is ...``):
+        a subclass that changes the law must not inherit a batch form of its parent's law.
+        """
+        return None
+
+
+class BatchController:
+    """``size`` copies of one controller, each with its own memory, evaluated together.
+
+    ``rows`` (an int array) says which copies a call is about, ``X`` their states ``(k, n)``
+    and ``t`` the absolute time (one sample instant for all).  :attr:`phase` is each copy's
+    phase as an index into :attr:`phases`; :meth:`phase_reason` the text of its last change.
+    Each implementation mirrors its scalar controller operation for operation.
+    """
+
+    phases: tuple[str, ...] = ("run",)
+    duration: float | None = None
+
+    def __init__(self, size: int, n_inputs: int = 1) -> None:
+        self.size, self.n_inputs = size, n_inputs
+        self.phase = np.zeros(size, dtype=np.int64)
+        self.t0 = np.zeros(size)
+
+    def reset(self, rows: NDArray, t: float, X: NDArray) -> None:
+        """Start the copies ``rows`` at time ``t`` in states ``X``."""
+        self.t0[rows] = t
+        self.phase[rows] = 0
+        self._reset(rows, X)
+
+    def _reset(self, rows: NDArray, X: NDArray) -> None:
+        """Subclass hook for :meth:`reset`."""
+
+    def __call__(self, rows: NDArray, t: float, X: NDArray) -> NDArray:  # pragma: no cover - abstract
+        """The inputs ``(k, m)`` of the copies ``rows``."""
+        raise NotImplementedError
+
+    def finished(self, rows: NDArray, t: float, X: NDArray) -> NDArray[np.bool_]:
+        """Which copies have run their natural length (open-loop trains)."""
+        if self.duration is None:
+            return np.zeros(len(rows), bool)
+        return t - self.t0[rows] >= self.duration - 1e-12
+
+    def phase_reason(self, row: int) -> str:
+        """Why copy ``row`` is in its phase (the transition's guard text)."""
+        return ""
+
 
 class LinearFeedback(Controller):
     """``u = u0 - K (x - x0)`` with angle errors wrapped (a hold at a point, MDL's affine atom).
@@ -94,3 +144,21 @@ class LinearFeedback(Controller):
 
     def _u(self, t: float, x: NDArray) -> NDArray:
         return self.u0 - self.K.dot(wrapped_error(x, self.x0, self._wrap_index))
+
+    def batch(self, size: int) -> BatchController | None:
+        return _BatchLinear(self, size) if type(self) is LinearFeedback else None
+
+
+class _BatchLinear(BatchController):
+    """:class:`LinearFeedback` on a batch: ``u = u0 - K wrap(x - x0)``, memoryless."""
+
+    def __init__(self, law: LinearFeedback, size: int) -> None:
+        super().__init__(size, law.n_inputs)
+        self.KT, self.x0, self.u0 = law.K.T.copy(), law.x0, law.u0
+        self.wrap = list(law._wrap_index)
+
+    def __call__(self, rows: NDArray, t: float, X: NDArray) -> NDArray:
+        e = X - self.x0
+        if self.wrap:
+            e[:, self.wrap] = (e[:, self.wrap] + _PI) % _TAU - _PI
+        return self.u0 - e @ self.KT

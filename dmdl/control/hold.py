@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from dmdl.control.base import Controller, wrapped_error
+from dmdl.control.base import BatchController, Controller, wrapped_error
 from dmdl.control.certify import CertifiedRegion
 from dmdl.control.library import Design, DesignRequest
 from dmdl.errors import ControlDesignError, plural
@@ -142,6 +142,48 @@ class HoldController(Controller):
         center = self._center
         dx = self._dx(x) if center is None else x - center  # before any reset: wrapped
         return self._bias - self.k.dot(dx)
+
+    def batch(self, size: int) -> BatchController | None:
+        return _BatchHold(self, size) if type(self) is HoldController else None
+
+
+class _BatchHold(BatchController):
+    """:class:`HoldController` on a batch.
+
+    What is chosen when a copy starts (``v``, the point's copy on the entry state's turn,
+    whether it was caught) is chosen by the scalar law itself, one copy at a time: starts are
+    rare events.  The per-sample law ``u = bias - k (x - center)`` and the look for entry into
+    the certified region of a copy not yet caught are one array expression.
+    """
+
+    def __init__(self, law: HoldController, size: int) -> None:
+        super().__init__(size, law.n_inputs)
+        from dmdl.automaton.vguards import region_margin
+
+        self.law = law
+        self.kT = law.k.T.copy()
+        self.bias = np.zeros((size, law.n_inputs))
+        self.center = np.zeros((size, law.point.size))
+        self.caught = np.ones(size, bool)
+        r = law.region
+        self._margin = region_margin(r) if isinstance(r, CertifiedRegion) else None
+
+    def _reset(self, rows: NDArray, X: NDArray) -> None:
+        law = self.law
+        for k, r in enumerate(rows.tolist()):
+            law._reset(np.array(X[k], dtype=float))
+            assert law._center is not None
+            self.bias[r], self.center[r], self.caught[r] = law._bias, law._center, law._caught
+
+    def __call__(self, rows: NDArray, t: float, X: NDArray) -> NDArray:
+        if self._margin is not None:
+            waiting = ~self.caught[rows]
+            if waiting.any():
+                sub = np.flatnonzero(waiting)
+                entered = sub[self._margin(X[sub]) >= 0.0]
+                if entered.size:  # the first sample inside: start again there (as __call__)
+                    self._reset(rows[entered], X[entered])
+        return self.bias[rows] - (X - self.center[rows]) @ self.kT
 
 
 # -- the design of a hold (every hold controller goes through hold_design) ----------------------

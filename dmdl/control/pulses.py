@@ -79,7 +79,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from dmdl.control.base import Controller
+from dmdl.control.base import BatchController, Controller
 from dmdl.control.library import ControllerSpec, Design, DesignRequest, ParamSpec, PlantRule
 from dmdl.errors import ControlDesignError, ParameterError, ShapeError
 from dmdl.errors import positive as _positive
@@ -268,6 +268,23 @@ class _PulseTrain(Controller):
 
     def _one(self, tau: FloatArray, k: int) -> FloatArray:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def batch(self, size: int) -> BatchController | None:
+        # open loop: every copy is the train at its own time since its start
+        return _BatchTrain(self, size) if type(self) in (DumbbellTrain, BeanTrain) else None
+
+
+class _BatchTrain(BatchController):
+    """A pulse train on a batch: :meth:`_PulseTrain.u_of_t` at each copy's time in its mode."""
+
+    def __init__(self, law: _PulseTrain, size: int) -> None:
+        super().__init__(size, 1)
+        self.law = law
+        self.duration = law.duration
+
+    def __call__(self, rows: NDArray, t: float, X: NDArray) -> NDArray:
+        tau = t - self.t0[rows]
+        return np.asarray(self.law.u_of_t(tau), dtype=float).reshape(len(rows), 1)
 
 
 def _cos_arc(tau: FloatArray, centre: float, amp: float, w: float, k: int) -> FloatArray:

@@ -33,7 +33,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from dmdl.control.base import Controller
+from dmdl.control.base import BatchController, Controller
 from dmdl.control.library import ControllerSpec, Design, DesignRequest, ParamSpec, PlantRule, at_point
 from dmdl.errors import ParameterError, ShapeError
 from dmdl.errors import positive as _positive
@@ -344,6 +344,132 @@ class SwingUpPulse(Controller):
             # At rest at the bottom nothing crosses: kick (Remark 4.2.1, either sign gains h^4/2).
             return np.array([self._start_pulse(t, along, e)])
         return np.zeros(1)
+
+
+    def batch(self, size: int) -> BatchController | None:
+        return _BatchSwingUp(self, size) if type(self) is SwingUpPulse else None
+
+
+class _BatchSwingUp(BatchController):
+    """:class:`SwingUpPulse` on a batch: the same memory, one array per field, and the same
+    law, each branch of :meth:`SwingUpPulse._u` a mask (the comments name the scalar lines)."""
+
+    phases = SwingUpPulse.phases
+
+    def __init__(self, law: SwingUpPulse, size: int) -> None:
+        super().__init__(size, 1)
+        self.law = law
+        self.u_max, self.h, self.delta = law.u_max, law.h, law.delta
+        self._angle, self._rate = law._angle, law._rate
+        self._sigma, self._w0, self._kappa = law._sigma, law._w0, law._kappa
+        self._inv_w0sq = 1.0 / float(law.link.w0sq)
+        z = np.zeros(size)
+        self.h_eff, self.prev_phi, self.pulse_sign = z + law.h, z + np.nan, z.copy()
+        self.width, self.t_prev, self.dt = z + law.h, z + np.nan, z.copy()
+        self.t_start, self.t_switch, self.e_before = z.copy(), z + np.nan, z.copy()
+        self.pulses = np.zeros(size, dtype=np.int64)
+        self.energy = z.copy()  # the E of each copy's last phase decision, for its reason
+
+    def _e(self, X: NDArray) -> NDArray:
+        w = X[:, self._rate]
+        return 0.5 * self._inv_w0sq * w * w + np.cos(X[:, self._angle])
+
+    def _band(self, e: NDArray) -> NDArray:
+        lo, hi = 1.0 - self.delta, 1.0 + self.delta
+        return np.where(e < lo, 0, np.where(e > hi, 2, 1))
+
+    def phase_reason(self, row: int) -> str:
+        return self.law._band_phase(float(self.energy[row]))[1]
+
+    def _reset(self, rows: NDArray, X: NDArray) -> None:
+        h = self.h
+        self.h_eff[rows], self.prev_phi[rows], self.pulse_sign[rows] = h, np.nan, 0.0
+        self.width[rows], self.t_prev[rows], self.dt[rows] = h, np.nan, 0.0
+        self.t_start[rows], self.t_switch[rows], self.e_before[rows] = 0.0, np.nan, 0.0
+        self.pulses[rows] = 0
+        e = self._e(X)
+        self.phase[rows], self.energy[rows] = self._band(e), e
+
+    def __call__(self, rows: NDArray, t_abs: float, X: NDArray) -> NDArray:
+        t = t_abs - self.t0[rows]
+        u = np.zeros(len(rows))
+        # the sample period, as the executor runs it
+        tp = self.t_prev[rows]
+        dt = self.dt[rows]
+        with np.errstate(invalid="ignore"):
+            newer = ~np.isnan(tp) & (t > tp)
+        dt = np.where(newer, t - tp, dt)
+        self.dt[rows], self.t_prev[rows] = dt, t
+        below = X[:, self._angle] - math.pi
+        phi = (below + math.pi) % (2.0 * math.pi) - math.pi
+        prev = self.prev_phi[rows]
+        self.prev_phi[rows] = phi
+        e = self._e(X)
+        sign = self.pulse_sign[rows]
+        in_pulse = sign != 0
+        done = np.zeros(len(rows), bool)  # rows whose input is decided
+        if in_pulse.any():
+            # _pulse_value: the pair in progress
+            ts, tsw, wd = self.t_start[rows], self.t_switch[rows], self.width[rows]
+            tol = 1e-9 * np.maximum(1.0, np.abs(t))
+            first = in_pulse & np.isnan(tsw)
+            with np.errstate(invalid="ignore"):
+                still_first = first & ((t <= ts) | (t - ts < wd - 0.5 * dt - tol))
+            u = np.where(still_first, sign * self.u_max, u)
+            done |= still_first
+            switching = first & ~still_first
+            tsw = np.where(switching, t, tsw)
+            self.t_switch[rows] = tsw
+            with np.errstate(invalid="ignore"):
+                second = in_pulse & ~done & (t - tsw < (tsw - ts) - tol)
+            u = np.where(second, -sign * self.u_max, u)
+            done |= second
+            ended = in_pulse & ~done
+            if ended.any():  # _end_pulse
+                lo, hi = 1.0 - self.delta, 1.0 + self.delta
+                eb = self.e_before[rows]
+                jumped = ended & (((eb < lo) & (e > hi)) | ((eb > hi) & (e < lo)))
+                self.h_eff[rows] = np.where(jumped, self.h_eff[rows] * 0.5, self.h_eff[rows])
+                sign = np.where(ended, 0.0, sign)
+                self.pulse_sign[rows] = sign
+        free = ~done
+        # _update_phase (a row whose pair goes on keeps its phase: the scalar law returns first)
+        band = self._band(e)
+        ph = self.phase[rows]
+        changed = free & (band != ph)
+        if changed.any():
+            ph = np.where(changed, band, ph)
+            self.phase[rows] = ph
+            self.energy[rows[changed]] = e[changed]
+        active = free & (ph != 1)  # coast: u = 0
+        if active.any():
+            d = X[:, self._rate]
+            with np.errstate(invalid="ignore"):
+                crossed = (~np.isnan(prev) & ((prev * phi < 0.0) | ((phi == 0.0) & (prev != 0.0)))
+                           & (np.abs(phi - prev) < np.pi))
+            along = self._sigma * np.where(d >= 0.0, 1.0, -1.0)
+            start = active & crossed
+            kick = active & ~crossed & (ph == 0) & (e + 1.0 <= 1e-12)
+            if start.any() or kick.any():
+                pump = ph == 0
+                sgn = np.where(start, np.where(pump, along, -along), along)
+                # _half_width for a pass, the current h for a kick
+                dn = np.abs(d) / self._w0
+                rate = self._kappa * dn * (dn * dn + 1.0)
+                he = self.h_eff[rows]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    shrunk = np.minimum(he, (np.abs(1.0 - e) / rate) ** (1.0 / 3.0) / self._w0)
+                width = np.where(start & (rate > 0.0), shrunk, he)
+                go = start | kick
+                idx = rows[go]
+                self.pulse_sign[idx] = sgn[go]
+                self.width[idx] = width[go]
+                self.t_start[idx] = t[go]
+                self.t_switch[idx] = np.nan
+                self.e_before[idx] = e[go]
+                self.pulses[idx] += 1
+                u = np.where(go, sgn * self.u_max, u)
+        return u[:, None]
 
 
 class EnergyControl(Controller):

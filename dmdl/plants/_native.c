@@ -361,6 +361,116 @@ Integrator_sample(Integrator *self, PyObject *const *args, Py_ssize_t nargs)
     return status_result(st);
 }
 
+/* A C-contiguous int64 buffer of exactly `count` values (sample_batch's statuses). */
+static int
+get_i64(PyObject *obj, Py_buffer *view, Py_ssize_t count, const char *what)
+{
+    if (PyObject_GetBuffer(obj, view, PyBUF_FORMAT | PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        PyErr_Clear();
+        PyErr_Format(PyExc_TypeError, "%s: expected a writable C-contiguous int64 buffer, got %.100s", what,
+                     Py_TYPE(obj)->tp_name);
+        return -1;
+    }
+    const char *fmt = view->format;
+    int ok = fmt != NULL && view->itemsize == 8 && (fmt[0] == 'q' || fmt[0] == 'l' || strcmp(fmt, "<q") == 0
+                                                    || strcmp(fmt, "=q") == 0 || strcmp(fmt, "<l") == 0);
+    if (!ok || view->len != count * 8) {
+        PyErr_Format(PyExc_TypeError, "%s: expected %zd int64 values", what, count);
+        PyBuffer_Release(view);
+        return -1;
+    }
+    return 0;
+}
+
+PyDoc_STRVAR(sample_batch_doc,
+"sample_batch(t0, t1, Y, U, OUT, H, STATUS, FAULT_T, PARAMS) -> None\n\n"
+"sample() for k trajectories at once (the batch engine, dmdl verify): row i integrates from\n"
+"Y[i] at t0 to t1 with U[i] held, as its own integrator whose carried step size is H[i] (NaN:\n"
+"none yet; updated), with the constants PARAMS[i] (a (k, n_params) float64 array) or, with\n"
+"PARAMS None, this integrator's.  OUT[i] gets the state (on success), STATUS[i] the sample's\n"
+"status (int64), FAULT_T[i] the fault's time.  Y, U, OUT, H, FAULT_T: C-contiguous float64.\n"
+"No steps are kept (no dense output); this integrator's own step size and constants are left\n"
+"as they were.");
+
+static PyObject *
+Integrator_sample_batch(Integrator *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 9) {
+        PyErr_Format(PyExc_TypeError, "sample_batch() takes 9 arguments (t0, t1, Y, U, OUT, H, STATUS, FAULT_T, "
+                     "PARAMS), got %zd", nargs);
+        return NULL;
+    }
+    double t0, t1;
+    if (get_double(args[0], &t0) < 0 || get_double(args[1], &t1) < 0) return NULL;
+    dop853 *s = &self->core;
+    const int n = s->n, m = s->m;
+    /* the row count is H's length: read it first, then check every buffer against it */
+    Py_buffer hv;
+    if (PyObject_GetBuffer(args[5], &hv, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        PyErr_Clear();
+        PyErr_SetString(PyExc_TypeError, "H: expected a writable C-contiguous float64 buffer");
+        return NULL;
+    }
+    const Py_ssize_t k = hv.len / (Py_ssize_t)sizeof(double);
+    PyBuffer_Release(&hv);
+    Py_buffer y, u, out, h, st, ft, pv;
+    int have_p = args[8] != Py_None;
+    if (get_f64(args[2], &y, k * n, 0, "Y") < 0) return NULL;
+    if (get_f64(args[3], &u, k * m, 0, "U") < 0) goto fail_y;
+    if (get_f64(args[4], &out, k * n, 1, "OUT") < 0) goto fail_u;
+    if (get_f64(args[5], &h, k, 1, "H") < 0) goto fail_out;
+    if (get_i64(args[6], &st, k, "STATUS") < 0) goto fail_h;
+    if (get_f64(args[7], &ft, k, 1, "FAULT_T") < 0) goto fail_st;
+    if (have_p && get_f64(args[8], &pv, k * self->n_params, 0, "PARAMS") < 0) goto fail_ft;
+    {
+        const double *Y = (const double *)y.buf, *U = (const double *)u.buf, *P = have_p ? (const double *)pv.buf : NULL;
+        double *O = (double *)out.buf, *H = (double *)h.buf, *FT = (double *)ft.buf;
+        long long *ST = (long long *)st.buf;
+        const double *k_own = s->k;
+        const double h_own = s->h;
+        const int has_own = s->has_h;
+        int abort_st = 0;
+        for (Py_ssize_t i = 0; i < k; i++) {
+            s->k = P ? P + i * self->n_params : k_own;
+            s->has_h = !isnan(H[i]);
+            s->h = s->has_h ? H[i] : 0.0;
+            int r = dop853_sample_keep(s, t0, t1, Y + i * n, U + i * m, 0, O + i * n); /* no dense output */
+            if (r < 0) {
+                abort_st = r;
+                break;
+            }
+            ST[i] = r;
+            FT[i] = s->fault_t;
+            H[i] = s->has_h ? s->h : NAN;
+        }
+        s->k = k_own;
+        s->h = h_own;
+        s->has_h = has_own;
+        if (have_p) PyBuffer_Release(&pv);
+        PyBuffer_Release(&ft);
+        PyBuffer_Release(&st);
+        PyBuffer_Release(&h);
+        PyBuffer_Release(&out);
+        PyBuffer_Release(&u);
+        PyBuffer_Release(&y);
+        if (abort_st < 0) return status_result(abort_st);
+        Py_RETURN_NONE;
+    }
+fail_ft:
+    PyBuffer_Release(&ft);
+fail_st:
+    PyBuffer_Release(&st);
+fail_h:
+    PyBuffer_Release(&h);
+fail_out:
+    PyBuffer_Release(&out);
+fail_u:
+    PyBuffer_Release(&u);
+fail_y:
+    PyBuffer_Release(&y);
+    return NULL;
+}
+
 PyDoc_STRVAR(kept_doc,
 "kept() -> tuple\n\n"
 "The accepted steps of the last interval (when it was integrated with keep), each as\n"
@@ -542,6 +652,7 @@ static PyMethodDef Integrator_methods[] = {
     {"rhs", (PyCFunction)(void (*)(void))Integrator_rhs, METH_FASTCALL, Integrator_rhs_doc},
     {"advance", (PyCFunction)(void (*)(void))Integrator_advance, METH_FASTCALL, advance_doc},
     {"sample", (PyCFunction)(void (*)(void))Integrator_sample, METH_FASTCALL, sample_doc},
+    {"sample_batch", (PyCFunction)(void (*)(void))Integrator_sample_batch, METH_FASTCALL, sample_batch_doc},
     {"kept", (PyCFunction)Integrator_kept, METH_NOARGS, kept_doc},
     {NULL},
 };

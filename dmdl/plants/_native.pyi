@@ -58,6 +58,11 @@ class Integrator:
                 out: NDArray[np.float64], keep: bool, /) -> int: ...
     def sample(self, t0: float, t1: float, y: NDArray[np.float64], u: NDArray[np.float64],
                out: NDArray[np.float64], /) -> int: ...
+    def sample_batch(self, t0: float, t1: float, Y: NDArray[np.float64], U: NDArray[np.float64],
+                     OUT: NDArray[np.float64], H: NDArray[np.float64], STATUS: NDArray[np.int64],
+                     FAULT_T: NDArray[np.float64], PARAMS: NDArray[np.float64] | None, /) -> None:
+        """sample() for k trajectories at once, each with its own carried step size H[i] and
+        (with PARAMS) its own constants; this integrator's own step size is left as it was."""
     def kept(self) -> tuple[tuple[float, float, bytes, bytes, bytes], ...]:
         """The accepted steps of the last kept interval: (t_old, t, y_old, y, K), the arrays
         as bytes of n, n and 13 x n float64."""

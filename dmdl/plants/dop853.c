@@ -387,9 +387,15 @@ dop853_advance(dop853 *s, double t0, double t1, const double *y0, const double *
 int
 dop853_sample(dop853 *s, double t0, double t1, const double *y0, const double *u, double *out)
 {
+    return dop853_sample_keep(s, t0, t1, y0, u, 1, out);
+}
+
+int
+dop853_sample_keep(dop853 *s, double t0, double t1, const double *y0, const double *u, int keep, double *out)
+{
     const int n = s->n, m = s->m;
     for (int i = 0; i < m; i++) s->u_work[i] = np_clip(u[i], -s->u_max[i], s->u_max[i]);
-    int st = dop853_advance(s, t0, t1, y0, s->u_work, 1, s->res);
+    int st = dop853_advance(s, t0, t1, y0, s->u_work, keep, s->res);
     if (st != DOP853_OK) return st;
     const double *x = s->res;
     double big = 0.0;

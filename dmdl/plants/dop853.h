@@ -154,6 +154,12 @@ int dop853_advance(dop853 *s, double t0, double t1, const double *y0, const doub
  * returns, or DOP853_NONFINITE_STATE or DOP853_DIVERGED. */
 int dop853_sample(dop853 *s, double t0, double t1, const double *y0, const double *u, double *out);
 
+/* dop853_sample() with the choice of keeping the steps (keep = 0: no dense output of the
+ * interval, for callers that do not locate guards, such as the batch engine; the same
+ * arithmetic otherwise). */
+int dop853_sample_keep(dop853 *s, double t0, double t1, const double *y0, const double *u, int keep,
+                       double *out);
+
 /* The vector field at one point: dx = f(x, u; k) (n, m, n values).  dx may alias x or u.  Not
  * counted in n_evals. */
 void dop853_eval(dop853 *s, const double *x, const double *u, double *dx);

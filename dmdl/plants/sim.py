@@ -57,7 +57,12 @@ class SimBackend(Backend):
     divergence : a state with any ``|x_i|`` beyond this is a fault (the model has left
         any region where it means anything)
     noise : standard deviation of additive measurement noise on every state (0 = exact)
-    seed : seed of the noise generator
+    seed : seed of the noise generator, or the generator itself (``dmdl run --sample K``
+        passes the noise stream of sample K of ``dmdl verify``)
+    quantize_bits : the angles are read through a resolver of this many bits per turn
+        (rounded to the nearest step, after the noise); None: exact
+    delay_samples : samples of input delay: the plant gets the input sent that many samples
+        before (zero before that), as ``dmdl verify --delay`` simulates a slower loop
     max_steps : integration steps one sample may take (:data:`~dmdl.plants.integrate.MAX_STEPS_PER_SAMPLE`);
         a plant that needs more is too stiff for the sample rate, and the step faults saying so
     native : None (default) integrates with the compiled core when it is built and the plant
@@ -86,9 +91,11 @@ class SimBackend(Backend):
         atol: float = 1e-11,
         divergence: float = 1e6,
         noise: float = 0.0,
-        seed: int | None = None,
+        seed: int | np.random.Generator | None = None,
         native: bool | None = None,
         max_steps: int = MAX_STEPS_PER_SAMPLE,
+        quantize_bits: int | None = None,
+        delay_samples: int = 0,
     ) -> None:
         self.plant = plant
         self.rate_hz = float(rate_hz)
@@ -117,6 +124,9 @@ class SimBackend(Backend):
         self.noise = noise
         self._seed = seed
         self._rng: np.random.Generator | None = None
+        self.quantize_bits = quantize_bits
+        self.delay_samples = int(delay_samples)
+        self._fifo: list[NDArray] = []
         self.t = 0.0
         self.x = np.zeros(plant.n_states)
         self._u_last = np.zeros(plant.n_inputs)
@@ -131,7 +141,7 @@ class SimBackend(Backend):
         """The sensor noise's generator (seeded with ``seed``), made on first use: a run without
         noise does not import numpy.random."""
         if self._rng is None:
-            self._rng = np.random.default_rng(self._seed)
+            self._rng = np.random.default_rng(self._seed)  # (a Generator given is used as it is)
         return self._rng
 
     @property
@@ -166,13 +176,18 @@ class SimBackend(Backend):
             self.integrator.divergence = value  # type: ignore[union-attr]
 
     def _measure(self) -> NDArray:
-        if self.noise > 0:
-            return self.x + self.rng.normal(0.0, self.noise, self.x.shape)
-        return self.x.copy()
+        x = self.x + self.rng.normal(0.0, self.noise, self.x.shape) if self.noise > 0 else self.x.copy()
+        if self.quantize_bits is not None:
+            # a resolver of 2**bits steps per turn on every angle (dmdl.automaton.batch.Sensor)
+            mask = self.plant.angle_mask
+            q = 2.0 * np.pi / (1 << self.quantize_bits)
+            x[mask] = np.round(x[mask] / q) * q
+        return x
 
     def start(self, x0: NDArray) -> tuple[float, NDArray]:
         """Start the plant at ``x0`` at time 0; the first measured sample."""
         self.t, self.x = 0.0, np.array(x0, dtype=float)
+        self._fifo = [np.zeros(self.plant.n_inputs) for _ in range(self.delay_samples)]
         self.stopped = False
         self.safe_stopped = False
         return self.t, self._measure()
@@ -208,6 +223,10 @@ class SimBackend(Backend):
         """Hold ``u`` (saturated to :attr:`u_max`) for one sample period; the next measured sample."""
         if self.safe_stopped:
             u = self._zero_u
+        if self.delay_samples:
+            # the input sent now acts `delay_samples` samples later
+            self._fifo.append(np.array(u, dtype=float).reshape(self.plant.n_inputs))
+            u = self._fifo.pop(0)
         sample = self._sample
         if sample is not None:
             # the compiled path: clip, integrate, check, all in one call

@@ -1,0 +1,102 @@
+"""The batch engine of `dmdl verify` against a loop of single runs, side by side, on the same samples.
+
+What a user would otherwise write is a loop of single runs: one `Executor` on one `SimBackend`
+per perturbed start, exactly what `dmdl run --sample K` does (the compiled integrator, the same
+controllers, the same checks).  Both run the same samples here; the loop runs a subset (it is
+slow) and its time per trajectory is compared with the batch's.  Two ratios are printed: per
+trajectory of wall time (the batch on every core, as `dmdl verify` runs by default, against the
+loop on one), and per core (the batch's CPU time per trajectory against the loop's), and the
+agreement of the samples both ran (statuses, transitions, final states).
+
+Cases (issue 12's targets on a 2-core machine): 10^5 ten-second trajectories of the rotary
+balance hold at 60 Hz (start within +-3 deg of upright), and 10^4 of scripts/swingup.chor
+(start within +-5 deg of hanging).
+
+    python bench/bench_batch.py                      # both cases, full size
+    python bench/bench_batch.py --scale 0.1          # a tenth of the samples
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from dmdl.automaton.ensemble import Perturbations, parse_perturb, remember_plan, sample_setup, verify  # noqa: E402
+from dmdl.automaton.executor import Executor  # noqa: E402
+from dmdl.checker import check_bytes  # noqa: E402
+from dmdl.plants.sim import SimBackend  # noqa: E402
+
+HOLD = """\
+plant rotary_pendulum
+  input |u| <= 20 rad/s^2
+  rate 60 Hz
+  start at {theta2: 0.02}
+
+point up = {theta2: 0}
+
+atom balance = hold up with lqr(Q = diag(1, 1, 100, 10), R = 1) for 10 s
+
+run balance
+"""
+
+
+def case(name: str, source: str, width: str, n: int, loop_n: int, workers: int) -> None:
+    res = check_bytes(source, name)
+    assert res.ok and res.plan is not None, res.render()
+    plan = res.plan
+    remember_plan(source, name, 0, plan)
+    pert = Perturbations((parse_perturb(width, plan.plant),))
+    t0, c0 = time.perf_counter(), time.process_time()
+    v = verify(source, name, pert, n, seed=1, workers=workers)
+    wall = time.perf_counter() - t0
+    # the batch's CPU time: its workers' (children's) and this process's
+    ch = os.times()
+    cpu = ch.children_user + ch.children_system + (time.process_time() - c0)
+    # the loop: single runs of the first loop_n samples, in this process
+    t1 = time.perf_counter()
+    statuses = []
+    for k in range(loop_n):
+        x0, plant, _ = sample_setup(plan, pert, 1, k)
+        p = copy.copy(plan)
+        p.x0, p.atoms = x0, list(plan.atoms)
+        r = Executor(p, SimBackend(plant, plan.rate_hz, u_max=plan.u_max)).run()
+        statuses.append(r.status)
+    loop = time.perf_counter() - t1
+    failed = {f["sample"] for f in v.failures}
+    agree = sum((s == "completed") == (k not in failed) for k, s in enumerate(statuses))
+    per_loop = loop / loop_n
+    per_batch = wall / n
+    print(f"{name}: {n} trajectories, {workers} workers ({v.integrator} integrator)")
+    print(f"  batch  {wall:8.2f} s wall  {n / wall:9.0f} trajectories/s   cpu {cpu:7.2f} s ({cpu / n * 1e3:.3f} ms each)")
+    print(f"  loop   {loop:8.2f} s for {loop_n}  {loop_n / loop:9.0f} trajectories/s   ({per_loop * 1e3:.3f} ms each)")
+    print(f"  ratio per trajectory (wall, batch on {workers} cores vs loop on 1): {per_loop / per_batch:6.1f}x")
+    print(f"  ratio per core (cpu per trajectory):                             {per_loop / (cpu / n):6.1f}x")
+    print(f"  verdict {v.successes}/{v.samples}; statuses of the {loop_n} looped samples agree: {agree}/{loop_n}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scale", type=float, default=1.0, help="fraction of the full sample counts")
+    ap.add_argument("--workers", type=int, default=len(os.sched_getaffinity(0)))
+    ap.add_argument("--loop", type=int, default=400, help="single runs in the loop baseline")
+    a = ap.parse_args()
+    with tempfile.TemporaryDirectory():
+        case("rotary balance hold, 10 s at 60 Hz", HOLD, "theta2=3deg", int(1e5 * a.scale), a.loop, a.workers)
+        swing = (ROOT / "scripts" / "swingup.chor").read_text()
+        case("scripts/swingup.chor", swing, "theta2=5deg", int(1e4 * a.scale), max(1, a.loop // 4), a.workers)
+
+
+if __name__ == "__main__":
+    main()
