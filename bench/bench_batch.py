@@ -58,12 +58,13 @@ def case(name: str, source: str, width: str, n: int, loop_n: int, workers: int) 
     plan = res.plan
     remember_plan(source, name, 0, plan)
     pert = Perturbations((parse_perturb(width, plan.plant),))
-    t0, c0 = time.perf_counter(), time.process_time()
+    before = os.times()
+    t0 = time.perf_counter()
     v = verify(source, name, pert, n, seed=1, workers=workers)
     wall = time.perf_counter() - t0
-    # the batch's CPU time: its workers' (children's) and this process's
-    ch = os.times()
-    cpu = ch.children_user + ch.children_system + (time.process_time() - c0)
+    # the batch's CPU time: its workers' (children, counted once they are joined) and this process's
+    after = os.times()
+    cpu = sum(getattr(after, f) - getattr(before, f) for f in ("user", "system", "children_user", "children_system"))
     # the loop: single runs of the first loop_n samples, in this process
     t1 = time.perf_counter()
     statuses = []

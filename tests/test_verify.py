@@ -212,3 +212,24 @@ def test_a_dask_cluster_of_two_workers_gives_the_local_verdict(tmp_path):
                 p.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def test_roa_samples_draw_the_empirical_basin_and_every_certified_start_is_caught(tmp_path):
+    import numpy as np
+
+    from dmdl.automaton.plot import empirical_basin
+    from dmdl.automaton.vguards import region_margin
+    from dmdl.checker import check_file
+
+    plan = check_file(SWINGUP).plan
+    hold = next(a for a in plan.atoms if a.name == "balance")
+    starts, ok, held = empirical_basin(plan, hold, 2, 3, (-1.0, 1.0), (-6.0, 6.0), 300, 1)
+    inside = region_margin(hold.region)(starts) >= 0
+    assert inside.sum() > 20 and (~inside).sum() > 20
+    # the certificate (dmdl check) says every start in the region converges: the plant agrees
+    assert ok[inside].all()
+    assert held == 2 * hold.catch_dwell
+    out = tmp_path / "basin.png"
+    proc = dmdl("roa", SWINGUP, "balance", "--samples", "200", "-o", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert out.stat().st_size > 10_000

@@ -760,13 +760,16 @@ def ellipse_of_slice(M: np.ndarray, c: float, i: int, j: int, n: int = 361) -> n
 
 
 def plot_roa(plan: Plan, atom: str, path: str | Path, *, slice_: tuple[str, str] | None = None,
-             force: bool = False) -> Path:
+             force: bool = False, samples: int = 0, seed: int = 0) -> Path:
     """Write the picture of hold ``atom``'s region on the slice of states ``slice_`` (default:
     the pendulum link's angle and rate) through its point: the certified set ``x'Px <= c``
     (:mod:`dmdl.control.certify`), exactly an ellipse there, solid; the ``L`` of the
     linearisation (Thm 4.1.2), dashed; the lines where the hold's linear law ``u = u_eq - k dx``
-    (4.7) reaches the bound, dotted.  Raises :class:`LogMismatchError` for an atom that is not a
-    hold with a region, :class:`~dmdl.errors.UnknownNameError` for unknown names."""
+    (4.7) reaches the bound, dotted.  With ``samples``, the empirical basin: that many starts
+    uniform over the picture's window (the other states at the point), each running the hold
+    alone in the batch engine (:func:`empirical_basin`), drawn caught or not.  Raises
+    :class:`LogMismatchError` for an atom that is not a hold with a region,
+    :class:`~dmdl.errors.UnknownNameError` for unknown names."""
     from dmdl.errors import UnknownNameError
 
     out = plot_path(path, force=force)
@@ -885,6 +888,14 @@ def plot_roa(plan: Plan, atom: str, path: str | Path, *, slice_: tuple[str, str]
             ins.set_title("certified set, enlarged", fontsize=7)
             ins.grid(alpha=0.3)
             ax.indicate_inset_zoom(ins, edgecolor="0.4")
+    if samples > 0:
+        starts, ok, held_s = empirical_basin(plan, a, i, j, xlim, ylim, samples, seed)
+        ax.scatter(starts[ok, i], starts[ok, j], s=6, c="#2a9d55", linewidths=0, zorder=3)
+        ax.scatter(starts[~ok, i], starts[~ok, j], s=9, c="#d1495b", marker="x", linewidths=0.8, zorder=3)
+        handles.append(mlines.Line2D([], [], color="#2a9d55", marker="o", ls="", ms=4,
+                                     label=f"caught and held {held_s:g} s ({int(ok.sum())} of {samples})"))
+        handles.append(mlines.Line2D([], [], color="#d1495b", marker="x", ls="", ms=5,
+                                     label=f"not ({int((~ok).sum())})"))
     ax.plot(point[i], point[j], "k+", ms=10, mew=1.5)
     handles.append(mlines.Line2D([], [], color="k", marker="+", ls="", ms=10, label="the hold's point"))
     ax.set_xlim(*xlim)
@@ -901,3 +912,25 @@ def plot_roa(plan: Plan, atom: str, path: str | Path, *, slice_: tuple[str, str]
     ax.legend(handles=handles, fontsize=8, loc="upper right", framealpha=0.85)
     ax.grid(alpha=0.3)
     return save_figure(fig, out, force=force)
+
+
+def empirical_basin(plan: Plan, atom: Any, i: int, j: int, xlim: tuple[float, float], ylim: tuple[float, float],
+                    samples: int, seed: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Which starts on the slice the hold catches: ``samples`` starts uniform over the window
+    (coordinates ``i``, ``j``; the others at the hold's point), each running the hold alone on
+    the simulated plant in the batch engine for its own duration, or for twice its catch dwell
+    when it has none.  A start succeeds when that run completes (caught within the dwell, never
+    leaving the region after).  Returns the starts, the successes and the time held."""
+    import dataclasses
+
+    from dmdl.automaton.batch import BatchExecutor
+
+    held = atom.duration if atom.duration is not None else 2.0 * atom.catch_dwell
+    one = dataclasses.replace(atom, duration=held, make_until=None, until=None)
+    sub = dataclasses.replace(plan, atoms=[one], duration=None)
+    rng = np.random.default_rng(seed)
+    X = np.tile(np.asarray(atom.point, dtype=float), (samples, 1))
+    X[:, i] = rng.uniform(*xlim, samples)
+    X[:, j] = rng.uniform(*ylim, samples)
+    res = BatchExecutor(sub, samples, x0=X).run()
+    return X, np.array([s == "completed" for s in res.status]), float(held)

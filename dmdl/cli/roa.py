@@ -21,6 +21,7 @@ examples:
   dmdl roa scripts/swingup.chor balance -o balance.png
   dmdl roa scripts/swingup.chor balance --slice theta1,theta2 -o balance-arm.png
   dmdl roa scripts/double_ud.chor hold_ud --slice theta3,theta3_dot -o hold_ud.png
+  dmdl roa scripts/swingup.chor balance --samples 400 -o balance-basin.png   with the empirical basin
 
 exit codes: 0 drawn, 1 the script is rejected by the checker, 2 usage error (an unknown atom or
 state, an atom that is not a hold, an output that cannot be written, no matplotlib).
@@ -45,6 +46,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="the picture (.png, .svg, .pdf...; default ATOM-roa.png)")
     p.add_argument("--force", action="store_true",
                    help="replace a file that is not a picture dmdl drew (never a symlink)")
+    p.add_argument("--samples", type=int, default=0, metavar="N",
+                   help="also draw the empirical basin: N starts on the slice, each running the hold alone "
+                        "(the batch engine of dmdl verify)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the --samples starts (default 0)")
     p.set_defaults(handler=run)
     return p
 
@@ -71,8 +76,12 @@ def run(args: argparse.Namespace) -> int:
             return EXIT_INVALID
         print(f"dmdl roa: error: {args.script} has no `run` line: its holds are not designed", file=sys.stderr)
         return EXIT_USAGE
+    if args.samples < 0:
+        print(f"dmdl roa: error: --samples must be >= 0, got {args.samples}", file=sys.stderr)
+        return EXIT_USAGE
     try:
-        written = plot_roa(result.plan, args.atom, out, slice_=args.slice_, force=args.force)
+        written = plot_roa(result.plan, args.atom, out, slice_=args.slice_, force=args.force,
+                           samples=args.samples, seed=args.seed)
     except DmdlError as exc:
         print(f"dmdl roa: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

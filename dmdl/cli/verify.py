@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from dmdl.cli import EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK, EXIT_USAGE
-from dmdl.errors import DmdlError
+from dmdl.errors import DmdlError, plural
 
 HELP = """\
 Run a checked choreography N times at once on the simulated plant, each run (a sample) with
@@ -195,10 +195,10 @@ def summary_text(v: Any, hint: str) -> str:
     lines = [head]
     p = v.perturbations
     cond = [f"{n} +-{w:.4g}" for n, w in p["perturb"].items()] + [f"{n} +-{w}" for n, w in p["param"].items()]
-    for key, fmt in (("noise", "noise {:g}"), ("delay", "delay {} samples"), ("quantize", "{}-bit angles"),
+    for key, fmt in (("noise", "noise {:g}"), ("delay", "input delay {}"), ("quantize", "{}-bit angles"),
                      ("u_max", "actuator |u| <= {:g}")):
         if p[key]:
-            cond.append(fmt.format(p[key]))
+            cond.append(fmt.format(plural(p[key], "sample") if key == "delay" else p[key]))
     lines.append("  perturbations: " + (", ".join(cond) if cond else "none (every sample is the nominal run)"))
     lines.append("  outcomes:")
     width = max((len(k) for k in v.outcomes), default=10)
