@@ -15,7 +15,7 @@ results do not depend on the target's instruction set.
 
 from setuptools import Extension, setup
 
-_FLAGS = ["-O2", "-ffp-contract=off"]
+_FLAGS = ["-O3", "-ffp-contract=off"]
 
 setup(ext_modules=[
     # dop853.c: the integrator core (plain C); _native.c: its CPython binding;

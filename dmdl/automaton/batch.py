@@ -52,6 +52,12 @@ from dmdl.plants.integrate import (
 _NOISE_BLOCK = 64
 
 
+def _at(A: NDArray, rows: NDArray) -> NDArray:
+    """``A[rows]`` to read; ``A`` itself when ``rows`` are all of its rows (they are sorted and
+    distinct wherever the engine makes them), the common case that needs no copy."""
+    return A if len(rows) == len(A) else A[rows]
+
+
 @dataclass(frozen=True)
 class Sensor:
     """What the simulated plant's measurement adds to the state: Gaussian noise of standard
@@ -263,6 +269,8 @@ class BatchExecutor:
                      **extra)
 
     def _finish(self, i: int, t: float) -> None:
+        if self.alive[i]:
+            self._n_alive -= 1
         self.alive[i] = False
         self.t_end[i] = t
 
@@ -379,6 +387,8 @@ class BatchExecutor:
         """Run every trajectory to its end."""
         N, plan = self.N, self.plan
         self.alive = np.ones(N, bool)
+        self._n_alive = N
+        self._all = np.arange(N)
         self.status: list[str] = ["completed"] * N
         self.fault: list[dict[str, Any] | None] = [None] * N
         self.cut: list[dict[str, Any] | None] = [None] * N
@@ -427,6 +437,8 @@ class BatchExecutor:
         return s.quantize(Y, self._angles)
 
     def _rows(self) -> NDArray:
+        if self._n_alive == self.N:
+            return self._all
         return np.flatnonzero(self.alive)
 
     def _sample(self) -> None:
@@ -444,9 +456,8 @@ class BatchExecutor:
             inv = rt.invariant
             if inv is None:
                 continue
-            tau = t - self.t_start[g]
-            with np.errstate(invalid="ignore"):
-                inside = inv.value(g, tau, X[g], self.U[g]) >= 0
+            tau = t - _at(self.t_start, g)
+            inside = inv.value(g, tau, _at(X, g), _at(self.U, g)) >= 0  # (NaN compares False, no warning)
             self._guard_errors(inv, t)
             before = self.inv_entered[g]
             self.inv_entered[g] = before | inside
@@ -482,9 +493,9 @@ class BatchExecutor:
         U_all = np.zeros((self.N, self.m))
         for a, g in self._groups(rows):
             rt = self.rt[a]
-            u = rt.controller(g, t, X[g])
-            ph = rt.controller.phase[g]
-            moved = np.flatnonzero(ph != self.seen_phase[g])
+            u = rt.controller(g, t, _at(X, g))
+            ph = _at(rt.controller.phase, g)
+            moved = np.flatnonzero(ph != _at(self.seen_phase, g))
             for k in moved.tolist():
                 r = int(g[k])
                 src = rt.mode(int(self.seen_phase[r]))
@@ -504,9 +515,9 @@ class BatchExecutor:
         rows = self._rows()
         if rows.size == 0:
             return
-        U = np.clip(U_all[rows], -plan.u_max, plan.u_max)
+        U = np.clip(_at(U_all, rows), -plan.u_max, plan.u_max)
         self.U[rows] = U
-        self.max_abs_u[rows] = np.maximum(self.max_abs_u[rows], np.max(np.abs(U), axis=1))
+        self.max_abs_u[rows] = np.maximum(_at(self.max_abs_u, rows), np.max(np.abs(U), axis=1))
         # 4. publish
         self.samples[rows] += 1
         # 5. advance: the plant gets the input sent `delay` samples before
@@ -517,7 +528,7 @@ class BatchExecutor:
         else:
             applied = U
         t1 = t + plan.dt
-        Xn, status = self.integrator.sample(t, t1, self.x_true[rows], applied, rows)
+        Xn, status = self.integrator.sample(t, t1, _at(self.x_true, rows), applied, rows)
         for k in np.flatnonzero(status).tolist():
             r = int(rows[k])
             self._record(r, "plant", self._plant_message(int(status[k]), r, t, t1), t, X[r], None)
@@ -554,8 +565,8 @@ class BatchExecutor:
         whether it is the duration (Executor._end_reason, in its order)."""
         rt = self.rt[a]
         p = rt.plan
-        X, U = self.X[g], self.U[g]
-        tau = t - self.t_start[g]
+        X, U = _at(self.X, g), _at(self.U, g)
+        tau = t - _at(self.t_start, g)
         k = len(g)
         fired = np.zeros(k, bool)
         code = np.zeros(k, dtype=np.int64)

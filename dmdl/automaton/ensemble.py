@@ -39,7 +39,7 @@ from dmdl.errors import DmdlError, UnknownNameError
 
 #: samples per chunk (one batch engine call): large enough that numpy's per-call cost is spread
 #: over many trajectories, small enough that a chunk's records fit in memory and a progress bar moves
-DEFAULT_CHUNK = 2000
+DEFAULT_CHUNK = 4000
 
 
 class PerturbationError(DmdlError, ValueError):
@@ -148,26 +148,31 @@ def check_perturbations(pert: Perturbations, plant: Any) -> None:
         raise PerturbationError(f"--noise: expected a finite number >= 0, got {pert.noise}")
 
 
-def _streams(seed: int, k: int) -> tuple[np.random.Generator, np.random.Generator]:
-    ss = np.random.SeedSequence(seed, spawn_key=(k,))
-    draws, noise = ss.spawn(2)
-    return np.random.Generator(np.random.PCG64(draws)), np.random.Generator(np.random.PCG64(noise))
+def _streams(seed: int, k: int) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
+    """Sample ``k``'s two seed streams: its draws (start, parameters) and its sensor noise."""
+    draws, noise = np.random.SeedSequence(seed, spawn_key=(k,)).spawn(2)
+    return draws, noise
 
 
-def sample_setup(plan: Any, pert: Perturbations, seed: int, k: int) -> tuple[NDArray, Any, np.random.Generator]:
-    """Sample ``k``'s start state, simulated plant and sensor-noise generator."""
-    draws, noise = _streams(seed, k)
+def sample_setup(plan: Any, pert: Perturbations, seed: int,
+                 k: int) -> tuple[NDArray, Any, np.random.Generator | None]:
+    """Sample ``k``'s start state, simulated plant and sensor-noise generator (None without
+    noise: a generator is made only for a stream that is drawn from)."""
+    draws_ss, noise_ss = _streams(seed, k)
     x0 = np.array(plan.x0, dtype=float)
-    for _, i, w in pert.starts:
-        x0[i] += draws.uniform(-w, w)
     plant = plan.plant
-    if pert.params:
-        values = dict(plant.params)
-        for name, w, rel in pert.params:
-            base = float(plant.params[name])
-            width = w * abs(base) if rel else w
-            values[name] = base + draws.uniform(-width, width)
-        plant = type(plant)(u_max=plant.u_max, **values)
+    if pert.starts or pert.params:
+        draws = np.random.Generator(np.random.PCG64(draws_ss))
+        for _, i, w in pert.starts:
+            x0[i] += draws.uniform(-w, w)
+        if pert.params:
+            values = dict(plant.params)
+            for name, w, rel in pert.params:
+                base = float(plant.params[name])
+                width = w * abs(base) if rel else w
+                values[name] = base + draws.uniform(-width, width)
+            plant = type(plant)(u_max=plant.u_max, **values)
+    noise = np.random.Generator(np.random.PCG64(noise_ss)) if pert.noise > 0 else None
     return x0, plant, noise
 
 

@@ -68,8 +68,7 @@ class BatchGuard:
     def fires(self, rows: NDArray, tau: NDArray, X: NDArray, U: NDArray) -> NDArray[np.bool_]:
         """Whether the guard fires for each row at this sample; updates edge memory."""
         v = self.value(rows, tau, X, U)
-        with np.errstate(invalid="ignore"):
-            return v >= 0.0  # NaN compares False, as the scalar Level's ``not isnan``
+        return v >= 0.0  # NaN compares False, as the scalar Level's ``not isnan``
 
 
 class _Level(BatchGuard):

@@ -127,7 +127,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="exit 3 unless the interval's lower end is at least P (for CI)")
     p.add_argument("--workers", type=int, default=None, metavar="W",
                    help="local processes (default: every core; 1: in this process)")
-    p.add_argument("--chunk", type=int, default=None, metavar="C", help="samples per batch (default up to 2000)")
+    p.add_argument("--chunk", type=int, default=None, metavar="C", help="samples per batch (default up to 4000)")
     p.add_argument("--dask", metavar="ADDRESS", help="run the chunks on a dask.distributed scheduler (tcp://host:8786)")
     p.add_argument("--force", action="store_true", help="let --plot replace a file dmdl did not write")
     p.set_defaults(handler=run)

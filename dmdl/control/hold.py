@@ -183,7 +183,9 @@ class _BatchHold(BatchController):
                 entered = sub[self._margin(X[sub]) >= 0.0]
                 if entered.size:  # the first sample inside: start again there (as __call__)
                     self._reset(rows[entered], X[entered])
-        return self.bias[rows] - (X - self.center[rows]) @ self.kT
+        full = len(rows) == self.size  # every copy (rows are sorted and distinct): no gathering
+        bias, center = (self.bias, self.center) if full else (self.bias[rows], self.center[rows])
+        return bias - (X - center) @ self.kT
 
 
 # -- the design of a hold (every hold controller goes through hold_design) ----------------------
