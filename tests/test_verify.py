@@ -15,7 +15,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 from conftest import ROOT, SCRIPTS, dmdl
@@ -215,7 +214,6 @@ def test_a_dask_cluster_of_two_workers_gives_the_local_verdict(tmp_path):
 
 
 def test_roa_samples_draw_the_empirical_basin_and_every_certified_start_is_caught(tmp_path):
-    import numpy as np
 
     from dmdl.automaton.plot import empirical_basin
     from dmdl.automaton.vguards import region_margin

@@ -128,20 +128,14 @@ def cell_source(source: str, filename: str, values: dict[str, float]) -> str:
 def run(args: argparse.Namespace) -> int:
     from dmdl.automaton.ensemble import remember_plan, verify
     from dmdl.checker import check_bytes
-    from dmdl.cli.verify import perturbations_from, read_script
+    from dmdl.cli.verify import checked_plot, perturbations_from, read_script
 
     if args.samples <= 0:
         print(f"dmdl sweep: error: --samples must be >= 1, got {args.samples}", file=sys.stderr)
         return EXIT_USAGE
-    plot_file = None
-    if args.plot is not None:
-        from dmdl.automaton.plot import plot_path
-
-        try:
-            plot_file = plot_path(args.plot, force=args.force)
-        except DmdlError as exc:
-            print(f"dmdl sweep: error: --plot: {exc}", file=sys.stderr)
-            return EXIT_USAGE
+    plot_file = checked_plot(args, "sweep")
+    if isinstance(plot_file, int):
+        return plot_file
     got = read_script(args.script, max(0, args.delay))
     if isinstance(got, int):
         return got

@@ -98,6 +98,20 @@ def simulation_conditions(args: argparse.Namespace, plan: Any) -> dict[str, Any]
     return out
 
 
+def checked_plot(args: argparse.Namespace, command: str) -> Path | None | int:
+    """The file ``--plot`` will write, checked before any work (None: no ``--plot``), or the
+    usage error's exit code (the error printed)."""
+    if args.plot is None:
+        return None
+    from dmdl.automaton.plot import plot_path
+
+    try:
+        return plot_path(args.plot, force=args.force)
+    except DmdlError as exc:
+        print(f"dmdl {command}: error: --plot: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
 def replay_hint(script: str, seed: int, args: argparse.Namespace) -> str:
     """The ``dmdl run`` flags that replay a sample (``K`` stands for its index)."""
     parts = [f"dmdl run {script} --seed {seed} --sample K"]
@@ -232,15 +246,9 @@ def run(args: argparse.Namespace) -> int:
     if args.chunk is not None and args.chunk < 1:
         print(f"dmdl verify: error: --chunk must be >= 1, got {args.chunk}", file=sys.stderr)
         return EXIT_USAGE
-    plot_file = None
-    if args.plot is not None:
-        from dmdl.automaton.plot import plot_path
-
-        try:
-            plot_file = plot_path(args.plot, force=args.force)
-        except DmdlError as exc:
-            print(f"dmdl verify: error: --plot: {exc}", file=sys.stderr)
-            return EXIT_USAGE
+    plot_file = checked_plot(args, "verify")
+    if isinstance(plot_file, int):
+        return plot_file
     if args.delay < 0:
         print(f"dmdl verify: error: --delay must be a whole number of samples >= 0, got {args.delay}", file=sys.stderr)
         return EXIT_USAGE
