@@ -306,3 +306,19 @@ def test_offset_reaches_the_rig_backend_and_needs_a_device(tmp_path):
     p = subprocess.run([sys.executable, "-m", "dmdl", "repl", str(SCRIPTS / "swingup.chor"), "--offset", "theta2=0.1"],
                        cwd=ROOT, capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
     assert p.returncode == 2 and "it needs --device" in p.stderr, p.stderr
+
+
+def test_a_json_lines_log_of_the_repl_starts_with_its_run_record(tmp_path):
+    log = tmp_path / "session.jsonl"
+    inp = tmp_path / "session.txt"
+    inp.write_text(f":log {log}\npump, balance\n:log off\n")
+    with open(inp) as f:
+        proc = subprocess.run([sys.executable, "-m", "dmdl", "repl", str(SCRIPT), "--json"], stdin=f,
+                              capture_output=True, text=True, timeout=90, cwd=ROOT, env=env_for(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    first = json.loads(log.read_text().splitlines()[0])
+    assert first["type"] == "run" and first["plant"] == "rotary_pendulum"
+    assert first["script"] == str(SCRIPT.resolve()) and first["backend"] == "simulated"
+    from dmdl.io.logread import read_log
+
+    assert read_log(log).meta["plant"] == "rotary_pendulum"

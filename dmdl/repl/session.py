@@ -471,8 +471,13 @@ class LiveSession:
         """Log every sample from now to ``path`` (.csv or .jsonl); None stops logging.
 
         ``force`` lets it replace a file that is not a log dmdl wrote (:mod:`dmdl.io.outputs`)."""
-        new = None if path is None else open_log(path, list(self.plant.state_names), list(self.plant.input_names),
-                                                 force=force)
+        from dmdl.io.log import run_record
+
+        # a JSON-lines log starts with its run's record, as `dmdl run --log` writes it
+        script = self.filename if self.filename and not self.filename.startswith("<") else None
+        new = None if path is None else open_log(
+            path, list(self.plant.state_names), list(self.plant.input_names), force=force,
+            run=run_record(self.plan, script=script, backend=self.backend.capabilities.kind))
 
         def swap() -> RunLog | None:
             self.log = new
