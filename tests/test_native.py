@@ -582,3 +582,40 @@ def test_a_state_decaying_to_rest_never_makes_the_error_norm_0_over_0(native):
     for _ in range(20 * 600):  # 600 s of simulated time
         _, x = s.step(np.array([-float(k @ x)]))
     assert np.all(np.isfinite(x)) and np.max(np.abs(x)) < 1e-100
+
+
+def test_sample_batch_is_sample_row_by_row_with_its_own_step_size_and_constants():
+    # the batch engine's call (dmdl verify): each row is its own integrator, the same bits as
+    # sample() on a fresh integrator of that row's constants, and the object's own state is kept
+    from dmdl.plants.integrate import NativeIntegrator, native_model
+    from dmdl.plants.rotary import RotaryPendulum
+
+    rng = np.random.default_rng(3)
+    plants = [RotaryPendulum(m2l2=0.109 * f) for f in (0.9, 1.0, 1.1)]
+    P = np.array([native_model(p).params for p in plants])
+    Y = rng.normal(0, 0.3, (3, 4))
+    U = rng.normal(0, 3, (3, 1))
+    it = NativeIntegrator.for_plant(plants[1], u_max=[20.0], divergence=1e6)
+    h = np.full(3, np.nan)
+    for step in range(5):
+        out, st, ft = np.empty_like(Y), np.zeros(3, dtype=np.int64), np.zeros(3)
+        it._c.sample_batch(step / 60, (step + 1) / 60, Y, U, out, h, st, ft, P)
+        assert (st == 0).all() and np.isfinite(h).all()
+        Y = out
+    # the reference: the same draws, one integrator per row
+    rng = np.random.default_rng(3)
+    Y0, U0 = rng.normal(0, 0.3, (3, 4)), rng.normal(0, 3, (3, 1))
+    for r, p in enumerate(plants):
+        one = NativeIntegrator.for_plant(p, u_max=[20.0], divergence=1e6)
+        y = Y0[r].copy()
+        for step in range(5):
+            o = np.empty(4)
+            assert one.sample(step / 60, (step + 1) / 60, y, U0[r], o) == 0
+            y = o
+        assert np.array_equal(y, Y[r])
+        assert one.h == h[r]
+    assert it.h is None  # the batch left the object's own step size alone
+    with pytest.raises(TypeError, match="STATUS"):
+        it._c.sample_batch(0.0, 0.1, Y, U, np.empty_like(Y), h, np.zeros(3), np.zeros(3), P)
+    with pytest.raises(TypeError, match="PARAMS"):
+        it._c.sample_batch(0.0, 0.1, Y, U, np.empty_like(Y), h, np.zeros(3, dtype=np.int64), np.zeros(3), P[:2])
