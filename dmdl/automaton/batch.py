@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dmdl.automaton.executor import RunResult
+from dmdl.automaton.executor import RunResult, never_caught_message, never_ended_message
 from dmdl.automaton.plan import AtomPlan, Plan
 from dmdl.automaton.vguards import BatchGuard, lower_batch
 from dmdl.control.base import BatchController, Controller
@@ -299,8 +299,7 @@ class BatchExecutor:
         rt = self.rt[self.atom[i]]
         inv = rt.invariant
         assert inv is not None
-        return _RowFault("never-caught", f"hold '{rt.plan.name}' never entered {inv.description} {when}: "
-                         "its controller never caught the state", guard=inv.description,
+        return _RowFault("never-caught", never_caught_message(rt.plan, inv.description, when), guard=inv.description,
                          state=x, dwell_s=rt.plan.catch_dwell)
 
     def _check_caught(self, i: int, x: NDArray, why: str) -> None:
@@ -311,15 +310,8 @@ class BatchExecutor:
     def _never_ended(self, i: int, x: NDArray, lim: float) -> _RowFault:
         rt = self.rt[self.atom[i]]
         a = rt.plan
-        why = f" ({a.limit_reason})" if a.limit_reason else ""
-        if rt.until is not None:
-            guard: str | None = f"until {rt.until.description}"
-            what = f"its guard '{guard}' never fired"
-        else:
-            guard = None
-            what = f"its controller ({a.controller_name or a.kind}) never finished"
-        return _RowFault("never-ended", f"{a.kind} '{a.name}' did not end within its limit of {lim:g} s{why}: "
-                         f"{what}", guard=guard, state=x, limit_s=lim, limit_reason=a.limit_reason)
+        message, guard = never_ended_message(a, rt.until.description if rt.until is not None else None, lim)
+        return _RowFault("never-ended", message, guard=guard, state=x, limit_s=lim, limit_reason=a.limit_reason)
 
     # -- atoms ---------------------------------------------------------------------------------
 

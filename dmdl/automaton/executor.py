@@ -47,7 +47,7 @@ Memory is bounded on a run of any length: of the transitions, the first and the 
 
 from __future__ import annotations
 
-__all__ = ["RunResult", "Executor", "run_plan", "Observer", "ActiveAtom"]
+__all__ = ["RunResult", "Executor", "run_plan", "Observer", "ActiveAtom", "never_caught_message", "never_ended_message"]
 
 import math
 import time
@@ -119,6 +119,24 @@ class Observer:
     def on_sample(self, t: float, j: int, mode: str, atom: str, x: NDArray, u: NDArray) -> None: ...
 
     def on_transition(self, record: dict[str, Any]) -> None: ...
+
+
+def never_caught_message(a: AtomPlan, region: str, when: str) -> str:
+    """The message of a ``never-caught`` fault of hold ``a`` whose region is ``region``."""
+    return f"hold '{a.name}' never entered {region} {when}: its controller never caught the state"
+
+
+def never_ended_message(a: AtomPlan, until: str | None, lim: float) -> tuple[str, str | None]:
+    """The message of a ``never-ended`` fault of atom ``a`` (its ``until`` guard's description,
+    None without one) past its limit ``lim``, and the guard the fault names."""
+    why = f" ({a.limit_reason})" if a.limit_reason else ""
+    if until is not None:
+        guard: str | None = f"until {until}"
+        what = f"its guard '{guard}' never fired"
+    else:
+        guard = None
+        what = f"its controller ({a.controller_name or a.kind}) never finished"
+    return f"{a.kind} '{a.name}' did not end within its limit of {lim:g} s{why}: {what}", guard
 
 
 class _Fault(Exception):
@@ -295,9 +313,8 @@ class Executor:
     def _never_caught(self, act: _Active, x: NDArray, when: str) -> _Fault:
         inv = act.invariant
         assert inv is not None
-        return _Fault("never-caught", f"hold '{act.plan.name}' never entered {inv.description} {when}: "
-                      "its controller never caught the state", guard=inv.description, mode=act.mode,
-                      state=x, dwell_s=act.plan.catch_dwell)
+        return _Fault("never-caught", never_caught_message(act.plan, inv.description, when), guard=inv.description,
+                      mode=act.mode, state=x, dwell_s=act.plan.catch_dwell)
 
     def _check_caught(self, act: _Active, x: NDArray, why: str) -> None:
         """A hold ending by its duration or the run's ``for`` must have caught its state."""
@@ -620,15 +637,8 @@ class Executor:
 
     def _never_ended(self, act: _Active, x: NDArray, lim: float) -> _Fault:
         a = act.plan
-        why = f" ({a.limit_reason})" if a.limit_reason else ""
-        if act.until is not None:
-            guard: str | None = f"until {act.until.description}"
-            what = f"its guard '{guard}' never fired"
-        else:
-            guard = None
-            what = f"its controller ({a.controller_name or a.kind}) never finished"
-        return _Fault("never-ended", f"{a.kind} '{a.name}' did not end within its limit of {lim:g} s{why}: "
-                      f"{what}", guard=guard, mode=act.mode, state=x, limit_s=lim,
+        message, guard = never_ended_message(a, act.until.description if act.until is not None else None, lim)
+        return _Fault("never-ended", message, guard=guard, mode=act.mode, state=x, limit_s=lim,
                       limit_reason=a.limit_reason)
 
     def run(self) -> RunResult:

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-__all__ = ["History", "Tee"]
+__all__ = ["History", "Tee", "mode_segments"]
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -184,15 +185,21 @@ class History(Observer):
     def segments(self) -> list[tuple[str, float, float]]:
         """Consecutive runs of one mode: ``(mode, t_start, t_end)``."""
         self.flush()
-        out: list[tuple[str, float, float]] = []
-        for t, m in zip(self._t[:self._n].tolist(), self._mode):
-            if out and out[-1][0] == m:
-                out[-1] = (m, out[-1][1], t)
-            else:
-                if out:
-                    out[-1] = (out[-1][0], out[-1][1], t)
-                out.append((m, t, t))
-        return out
+        return mode_segments(self._t[:self._n].tolist(), self._mode)
+
+
+def mode_segments(times: Sequence[float], modes: Sequence[str]) -> list[tuple[str, float, float]]:
+    """Consecutive runs of one mode in a trace: ``(mode, t_start, t_end)``, each ending where
+    the next begins."""
+    out: list[tuple[str, float, float]] = []
+    for t, m in zip(times, modes):
+        if out and out[-1][0] == m:
+            out[-1] = (m, out[-1][1], t)
+        else:
+            if out:
+                out[-1] = (out[-1][0], out[-1][1], t)
+            out.append((m, t, t))
+    return out
 
 
 class Tee(Observer):

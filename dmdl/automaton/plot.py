@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from dmdl import __version__
-from dmdl.automaton.history import History
+from dmdl.automaton.history import History, mode_segments
 from dmdl.automaton.plan import Plan
 from dmdl.control.certify import CertifiedRegion
 from dmdl.errors import DmdlError
@@ -153,15 +153,7 @@ class Trace:
     def segments(self) -> list[tuple[str, float, float]]:
         """Consecutive runs of one mode: ``(mode, t_start, t_end)``, each ending where the
         next begins."""
-        out: list[tuple[str, float, float]] = []
-        for t, m in zip(self.t.tolist(), self.mode):
-            if out and out[-1][0] == m:
-                out[-1] = (m, out[-1][1], t)
-            else:
-                if out:
-                    out[-1] = (out[-1][0], out[-1][1], t)
-                out.append((m, t, t))
-        return out
+        return mode_segments(self.t.tolist(), self.mode)
 
     @property
     def dt(self) -> float:
