@@ -16,9 +16,10 @@ SIM_AVRFLAGS := -mmcu=atmega2560 -DF_CPU=16000000UL -Os -g -std=gnu11 -Wall -Wex
 .PHONY: all clean
 all: $(SIM_OUT)/simrig $(SIM_OUT)/sim-test/simtest.elf
 
-$(SIM_OUT)/simrig: simrig.c ../../dmdl/plants/_models.h Makefile
+# the trace decodes frames with the firmware's own CRC and COBS (core/frame.c)
+$(SIM_OUT)/simrig: simrig.c ../core/frame.c ../core/frame.h ../../dmdl/plants/_models.h Makefile
 	@mkdir -p $(SIM_OUT)
-	$(SIM_HOSTCC) $(SIM_CFLAGS) -o $@ simrig.c $(SIM_LDLIBS)
+	$(SIM_HOSTCC) $(SIM_CFLAGS) -o $@ simrig.c ../core/frame.c $(SIM_LDLIBS)
 
 $(SIM_OUT)/sim-test/simtest.elf: test/simtest.c Makefile
 	@mkdir -p $(SIM_OUT)/sim-test

@@ -78,6 +78,7 @@ typedef struct {
     const char *constants;
 } ModelSpec;
 #include "../../dmdl/plants/_models.h"
+#include "../core/frame.h"
 
 #define ROTARY_KEY "dmdl.plants.rotary:RotaryPendulum"
 
@@ -446,37 +447,8 @@ static void pin_en_notify(avr_irq_t *irq, uint32_t value, void *param)
 /* frames on the wire (docs/protocol.md), decoded for the trace only                        */
 /* ---------------------------------------------------------------------------------------- */
 
-static uint16_t crc16(const uint8_t *p, size_t n)
-{
-    uint16_t crc = 0xFFFF;
-    while (n--) {
-        crc ^= (uint16_t)(*p++ << 8);
-        for (int i = 0; i < 8; i++)
-            crc = (crc & 0x8000) ? (uint16_t)((crc << 1) ^ 0x1021) : (uint16_t)(crc << 1);
-    }
-    return crc;
-}
-
-static int cobs_decode(const uint8_t *in, size_t n, uint8_t *out, size_t max)
-{
-    size_t i = 0, o = 0;
-    while (i < n) {
-        uint8_t code = in[i++];
-        if (code == 0 || i + code - 1 > n)
-            return -1;
-        for (uint8_t k = 1; k < code; k++) {
-            if (in[i] == 0 || o == max)
-                return -1;
-            out[o++] = in[i++];
-        }
-        if (code != 0xFF && i < n) {
-            if (o == max)
-                return -1;
-            out[o++] = 0;
-        }
-    }
-    return (int)o;
-}
+/* crc16() and cobs_decode() are the firmware's own (core/frame.c): the trace decodes the wire
+ * with the code that wrote it, and there is one copy to keep right. */
 
 static float f32_at(const uint8_t *p)
 {
@@ -498,7 +470,7 @@ static int frame_decode(const framer_t *fr, uint8_t *d, int *n)
 {
     if (fr->overflow || fr->len == 0)
         return 0;
-    *n = cobs_decode(fr->buf, fr->len, d, 64);
+    *n = cobs_decode(fr->buf, fr->len, d, FRAME_MAX);
     if (*n < 5)
         return 0;
     uint16_t crc = (uint16_t)(d[*n - 2] | (d[*n - 1] << 8));
