@@ -184,7 +184,11 @@ def test_repl_plot_checks_the_path_and_says_the_file_written(tmp_path: Path) -> 
     assert [o["ok"] for o in out] == [False, False, True], out
     assert "the directory missing does not exist" in out[0]["message"]
     assert "unsupported picture format .xyz" in out[1]["message"]
-    assert out[2]["message"] == "plot: sess.png"
+    # the reply's first line; any further lines are the plant's own events while the line ran
+    # (the script's hold settles 2 s in, which a slow machine's plotting can outlast)
+    first, *events = out[2]["message"].splitlines()
+    assert first == "plot: sess.png"
+    assert all(e.lstrip().startswith("t =") for e in events), events
     assert (tmp_path / "sess.png").read_bytes().startswith(b"\x89PNG")
     assert not (tmp_path / "sess").exists()
 

@@ -146,7 +146,10 @@ def test_piped_session_prints_one_json_object_per_line(tmp_path):
     by = {o["input"]: o for o in out}
     assert by["balance"]["ok"] is False and by["balance"]["where"] == "down"
     assert checker_message("balance", "down") in by["balance"]["message"]
-    assert by[""]["ok"] is True and by[""]["message"] == ""
+    # an empty line says nothing of its own; only the plant's events while it ran, if any (the
+    # script's hold settles 2 s in, which a slow machine can reach by this line)
+    assert by[""]["ok"] is True
+    assert all(e.lstrip().startswith("t =") for e in by[""]["message"].splitlines()), by[""]["message"]
     assert by["pump, balance"]["ok"] is True
     # the fragment ran to its end before the next line was read: the catch is in its message
     assert "-> balance [until in roa(balance)]" in by["pump, balance"]["message"]
