@@ -525,7 +525,10 @@ class BatchExecutor:
             r = int(rows[k])
             self._record(r, "plant", self._plant_message(int(status[k]), r, t, t1), t, X[r], None)
         ok = status == 0
-        self.x_true[rows[ok]] = Xn[ok]
+        if rows.size == self.N and ok.all():
+            self.x_true = Xn  # every row moved on: no scatter (Xn is a fresh array)
+        else:
+            self.x_true[rows[ok]] = Xn[ok]
         self.t = t1
         Xm = self._measure(self.x_true)
         if rows.size == self.N and ok.all():

@@ -243,6 +243,12 @@ class NativeBatchIntegrator:
         U = np.ascontiguousarray(U, dtype=float)
         out = np.empty_like(Y)
         status = np.zeros(k, dtype=np.int64)
+        if k == len(self.h):
+            # every row (rows are sorted and distinct): the C call updates the step sizes and
+            # fault times in place, with no gathering and scattering
+            P = self._const
+            self._c.sample_batch(float(t0), float(t1), Y, U, out, self.h, status, self.fault_t, P)
+            return out, status
         h = np.ascontiguousarray(self.h[rows])
         ft = np.zeros(k)
         P = None if self._const is None else np.ascontiguousarray(self._const[rows])
