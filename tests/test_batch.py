@@ -155,3 +155,33 @@ def test_verify_failures_replay_with_dmdl_run_sample(tmp_path):
         if want != "completed":
             assert (d["fault"] or {}).get("kind") == fail["fault"]
             assert d["duration_s"] == pytest.approx(fail["t"], abs=1e-9)
+
+
+def test_a_batch_hold_starts_as_the_scalar_law_chooses():
+    # _BatchHold._reset chooses v, the point's copy on the entry state's turn and "caught" for
+    # the copies that start inside the certified region as array expressions; the scalar law
+    # (HoldController._reset) is the reference, copy by copy, inside and outside the region and
+    # on other turns of the angle
+    from dmdl.control.certify import CertifiedRegion
+
+    plan = check_file(SCRIPTS / "swingup.chor").plan
+    a = next(a for a in plan.atoms if a.kind == "hold" and isinstance(a.make_controller().region, CertifiedRegion))
+    law = a.make_controller()
+    r = law.region
+    rng = np.random.default_rng(3)
+    c = np.asarray(r.center, dtype=float)
+    X = c + rng.normal(scale=0.02, size=(40, c.size))
+    X[10:20] = c + rng.normal(scale=2.0, size=(10, c.size))  # outside: the linear region's law
+    for i in law._angle_index:
+        X[20:30, i] += 2 * np.pi * rng.integers(-3, 4, size=10)  # other turns of the angle
+    ctrl = law.batch(len(X))
+    assert ctrl is not None
+    ctrl.reset(np.arange(len(X)), 0.0, X)
+    caught = 0
+    for k, x in enumerate(X):
+        law.reset(0.0, x)
+        caught += law._caught
+        assert ctrl.caught[k] == law._caught, k
+        np.testing.assert_allclose(ctrl.bias[k], law._bias, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(ctrl.center[k], law._center)
+    assert 0 < caught < len(X)  # both paths ran

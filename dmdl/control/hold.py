@@ -170,6 +170,27 @@ class _BatchHold(BatchController):
 
     def _reset(self, rows: NDArray, X: NDArray) -> None:
         law = self.law
+        r0 = law.region
+        if self._margin is not None and isinstance(r0, CertifiedRegion) and not r0.empty and law.n_inputs == 1:
+            # the scalar law's choice (HoldController._reset) as array expressions for the copies
+            # that start caught, the common case: v = best_v(x) and the point's copy on x's turn
+            X = np.asarray(X, dtype=float)
+            with np.errstate(invalid="ignore"):
+                caught = self._margin(X) >= -_CATCH_SLACK
+            idx = np.flatnonzero(caught)
+            if idx.size:
+                Xc = X[idx]
+                v = np.asarray(r0.best_v(Xc), dtype=float).reshape(-1)
+                center = np.broadcast_to(law.point, Xc.shape).copy()
+                for i in law._angle_index:
+                    d = np.round((Xc[:, i] - law.point[i]) / (2.0 * np.pi))
+                    center[:, i] += np.where(np.isfinite(Xc[:, i]), 2.0 * np.pi * d, 0.0)
+                rc = rows[idx]
+                self.bias[rc] = law.u_eq + v[:, None]
+                self.center[rc] = center
+                self.caught[rc] = True
+            rest = np.flatnonzero(~caught)
+            rows, X = rows[rest], X[rest]
         for k, r in enumerate(rows.tolist()):
             law._reset(np.array(X[k], dtype=float))
             assert law._center is not None
