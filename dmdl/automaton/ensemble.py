@@ -148,21 +148,21 @@ def check_perturbations(pert: Perturbations, plant: Any) -> None:
         raise PerturbationError(f"--noise: expected a finite number >= 0, got {pert.noise}")
 
 
-def _streams(seed: int, k: int) -> tuple[np.random.SeedSequence, np.random.SeedSequence]:
-    """Sample ``k``'s two seed streams: its draws (start, parameters) and its sensor noise."""
-    draws, noise = np.random.SeedSequence(seed, spawn_key=(k,)).spawn(2)
-    return draws, noise
+def _stream(seed: int, k: int, which: int) -> np.random.SeedSequence:
+    """One of sample ``k``'s two seed streams: 0 its draws (start, parameters), 1 its sensor
+    noise.  These are the children ``SeedSequence(seed, spawn_key=(k,)).spawn(2)[which]``
+    (a child's spawn key is its parent's plus its index), made directly: a third of the cost."""
+    return np.random.SeedSequence(seed, spawn_key=(k, which))
 
 
 def sample_setup(plan: Any, pert: Perturbations, seed: int,
                  k: int) -> tuple[NDArray, Any, np.random.Generator | None]:
     """Sample ``k``'s start state, simulated plant and sensor-noise generator (None without
     noise: a generator is made only for a stream that is drawn from)."""
-    draws_ss, noise_ss = _streams(seed, k)
     x0 = np.array(plan.x0, dtype=float)
     plant = plan.plant
     if pert.starts or pert.params:
-        draws = np.random.Generator(np.random.PCG64(draws_ss))
+        draws = np.random.Generator(np.random.PCG64(_stream(seed, k, 0)))
         for _, i, w in pert.starts:
             x0[i] += draws.uniform(-w, w)
         if pert.params:
@@ -172,7 +172,7 @@ def sample_setup(plan: Any, pert: Perturbations, seed: int,
                 width = w * abs(base) if rel else w
                 values[name] = base + draws.uniform(-width, width)
             plant = type(plant)(u_max=plant.u_max, **values)
-    noise = np.random.Generator(np.random.PCG64(noise_ss)) if pert.noise > 0 else None
+    noise = np.random.Generator(np.random.PCG64(_stream(seed, k, 1))) if pert.noise > 0 else None
     return x0, plant, noise
 
 
@@ -334,6 +334,15 @@ def fold(script: str, outcomes: Iterable[SampleOutcome], *, requested: int, seed
                    workers=workers, engine=engine)
 
 
+def balanced_chunk(samples: int, workers: int) -> int:
+    """Samples per chunk: at most DEFAULT_CHUNK, and as many chunks as a whole multiple of the
+    workers, all of nearly one size, so that no worker is left with the last chunk alone
+    (10^4 samples on 2 workers: 4 chunks of 2500, not 4000, 4000 and 2000)."""
+    w = max(1, workers)
+    rounds = math.ceil(samples / (w * DEFAULT_CHUNK))
+    return max(1, math.ceil(samples / (w * max(1, rounds))))
+
+
 def _jobs(source: str, filename: str, pert: Perturbations, seed: int, n: int, chunk: int,
           native: bool | None) -> list[ChunkJob]:
     return [ChunkJob(source, filename, pert, seed, k, min(k + chunk, n), native) for k in range(0, n, chunk)]
@@ -368,8 +377,7 @@ def verify(source: str, filename: str, pert: Perturbations, samples: int, *, see
     plan_of(source, filename, pert.delay)  # rejected scripts fail here, before any worker starts
     workers = cpu_count() if workers is None else max(1, int(workers))
     if chunk is None:
-        # at least one chunk per worker, at most DEFAULT_CHUNK samples each
-        chunk = max(1, min(DEFAULT_CHUNK, math.ceil(samples / max(1, workers))))
+        chunk = balanced_chunk(samples, workers)
     jobs = _jobs(source, filename, pert, seed, samples, chunk, native)
     outcomes: list[SampleOutcome] = []
     fallbacks: dict[str, str] = {}
