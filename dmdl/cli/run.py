@@ -176,17 +176,16 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
     if not (args.noise >= 0 and args.noise < float("inf")):
         print("dmdl run: error: --noise must be a finite number >= 0", file=sys.stderr)
         return EXIT_USAGE
-    plot_file = None
+    # before anything moves: matplotlib is there and the picture can be written (the file
+    # written is the one printed: `--plot run` writes run.png, as matplotlib's savefig does)
+    plot_file: Path | None = None
     if args.plot is not None:
-        # before anything moves: matplotlib is there and the picture can be written (the file
-        # written is the one printed: `--plot run` writes run.png, as matplotlib's savefig does)
-        from dmdl.automaton.plot import plot_path
+        from dmdl.cli.verify import checked_plot
 
-        try:
-            plot_file = plot_path(args.plot, force=args.force)
-        except DmdlError as exc:
-            print(f"dmdl run: error: --plot: {exc}", file=sys.stderr)
-            return EXIT_USAGE
+        checked = checked_plot(args, "run")
+        if isinstance(checked, int):
+            return checked
+        plot_file = checked
     animate_file = None
     if args.animate is not None:
         # as --plot: the format, the tool it needs (ffmpeg for .mp4) and the place, before the run
