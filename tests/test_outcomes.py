@@ -328,3 +328,73 @@ def test_every_status_maps_to_its_exit_code():
 
     assert (EXIT_OK, EXIT_FAULT, EXIT_CUT, EXIT_INTERRUPTED) == (0, 3, 4, 130)
     assert math.isfinite(DEFAULT_ATOM_LIMIT_S)
+
+
+# -- 7. Ctrl-C at a sample's boundary -----------------------------------------------------------
+
+
+def _interrupted_run(tmp_path, where: str, at: int = 10, twice: bool = False):
+    """swingup.chor on the simulated plant with Executor.interrupt() (what dmdl run's SIGINT and
+    SIGTERM handler calls) called at sample ``at``: during the sample's own work, before its row
+    is written (from the controller's step 3), or while the executor waits for the plant (from
+    the backend's step), or while the run stops (from the backend's stop)."""
+    from dmdl.io.log import open_log
+
+    plan = plan_of((SCRIPTS / "swingup.chor").read_text())
+    seen = {"inputs": 0, "steps": 0}
+
+    class Ex(Executor):
+        def _input(self, act, t, x):
+            seen["inputs"] += 1
+            if where == "sample" and seen["inputs"] == at:
+                self.interrupt()
+                if twice:
+                    self.interrupt()
+            return super()._input(act, t, x)
+
+    class Sim(SimBackend):
+        def step(self, u):
+            seen["steps"] += 1
+            if where == "wait" and seen["steps"] == at:
+                ex.interrupt()
+            return super().step(u)
+
+        def stop(self):
+            if where == "stop":
+                ex.interrupt()  # the safe stop is not cut short
+            super().stop()
+
+    log_path = tmp_path / "run.csv"
+    log = open_log(log_path, list(plan.plant.state_names), list(plan.plant.input_names))
+    ex = Ex(plan, Sim(plan.plant, plan.rate_hz, u_max=plan.u_max), log=log, until=3.0)
+    return ex.run(), read_csv(log_path), plan.dt
+
+
+def test_an_interrupt_during_a_sample_stops_after_it_is_answered_and_logged(tmp_path):
+    res, rows, dt = _interrupted_run(tmp_path, "sample", at=10)
+    assert res.status == "aborted" and res.atoms[-1]["ended_by"] == "interrupted"
+    # asked before the 10th sample's row: that sample was finished (its row is the last), and
+    # no further sample was taken
+    assert res.samples == len(rows) == 10
+    assert float(rows[-1]["t"]) == pytest.approx(res.duration_s, abs=1e-6)
+    assert res.duration_s == pytest.approx(9 * dt, abs=1e-9)
+
+
+def test_an_interrupt_while_waiting_for_the_plant_stops_at_once(tmp_path):
+    res, rows, dt = _interrupted_run(tmp_path, "wait", at=10)
+    assert res.status == "aborted"
+    # raised in the wait after the 10th sample: its row is the last, the next never came
+    assert res.samples == len(rows) == 10
+    assert float(rows[-1]["t"]) == pytest.approx(res.duration_s, abs=1e-6)
+
+
+def test_a_second_interrupt_during_a_sample_stops_at_once(tmp_path):
+    # the escape from a sample that never finishes: the second call raises where it is, in
+    # step 3 of the 10th sample, which therefore has no row
+    res, rows, dt = _interrupted_run(tmp_path, "sample", at=10, twice=True)
+    assert res.status == "aborted" and res.samples == len(rows) == 9
+
+
+def test_an_interrupt_while_the_run_stops_is_ignored(tmp_path):
+    res, rows, dt = _interrupted_run(tmp_path, "stop")
+    assert res.status == "cut" and len(rows) == res.samples > 0  # --until 3 s, then the safe stop

@@ -236,6 +236,10 @@ class Executor:
         self.u = np.zeros(self.plant.n_inputs)
         self._act: _Active | None = None
         self.t_prev: float | None = None
+        # interrupt(): the sample being processed (steps 1 to 4) is finished before it acts
+        self._in_sample = False
+        self._interrupt_pending = False
+        self._stopping = False
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -477,19 +481,44 @@ class Executor:
         backend, or ``KeyboardInterrupt``.
         """
         t, x, act = self.t, self.x, self._act
-        ctx = self._check_invariant(act, t, x)
-        if not self.live and self._run_ends(t, x, ctx):
-            return False
-        moved = self._transitions(act, t, x, ctx)
-        if moved is None:
-            return False
-        act, t, x = moved
-        u, mode, atom = self._input(act, t, x)
-        if self._split:
-            self.backend.send_command(u)  # a rig gets its COMMAND before anything else
-        self._publish(t, mode, atom, u, x)
+        self._in_sample = True
+        try:
+            ctx = self._check_invariant(act, t, x)
+            if not self.live and self._run_ends(t, x, ctx):
+                return False
+            moved = self._transitions(act, t, x, ctx)
+            if moved is None:
+                return False
+            act, t, x = moved
+            u, mode, atom = self._input(act, t, x)
+            if self._split:
+                self.backend.send_command(u)  # a rig gets its COMMAND before anything else
+            self._publish(t, mode, atom, u, x)
+        finally:
+            self._in_sample = False
+        if self._interrupt_pending:
+            # asked during this sample: it is answered and logged, and the run stops here
+            self._interrupt_pending = False
+            raise KeyboardInterrupt
         self._advance(t, u)
         return True
+
+    def interrupt(self) -> None:
+        """Stop the run as Ctrl-C does (a signal handler's call, in the thread that runs it).
+
+        While the executor waits for the plant (the next sample, or the wall clock) this raises
+        ``KeyboardInterrupt`` at once.  During a sample's own work (steps 1 to 4) it waits for
+        that sample to be finished: a COMMAND sent to a rig always has its row in the log, and the
+        run's last row is where it stopped.  A second call before then raises at once.  While
+        :meth:`run` stops the plant and closes the log it does nothing (the run is stopping).
+        """
+        if self._stopping:
+            return
+        if self._in_sample and not self._interrupt_pending:
+            self._interrupt_pending = True
+            return
+        self._interrupt_pending = False
+        raise KeyboardInterrupt
 
     def _check_invariant(self, act: _Active | None, t: float, x: NDArray) -> GuardContext | None:
         """Step 1: the state is finite and the running hold stays in (or gets into) its region.
@@ -654,9 +683,14 @@ class Executor:
         except BaseException as exc:  # noqa: BLE001 - classified below, re-raised if unknown
             status, fault = self.classify(exc)
         finally:
-            self.backend.stop()
-            if self.log is not None:
-                self.log.close()
+            self._stopping = True  # interrupt() does nothing now: the safe stop and the log finish
+            try:
+                self.backend.stop()
+                if self.log is not None:
+                    self.log.close()
+            finally:
+                self._stopping = False
+                self._interrupt_pending = False
         return self.result(status, fault)
 
     def classify(self, exc: BaseException) -> tuple[str, dict[str, Any] | None]:

@@ -265,14 +265,20 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
     observer = Tee(display, history) if history else display
     if view is not None:
         observer = Tee(observer, view.publisher)
-    # SIGTERM stops safely too, like Ctrl-C
-    old = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    ex = Executor(plan, backend, log=log, observer=observer, until=args.until,
+                  continuous=args.continuous, realtime=args.realtime or view is not None)
+
+    def stop(*_: Any) -> None:
+        ex.interrupt()  # at once while waiting; else when the sample in hand is answered and logged
+
+    # Ctrl-C and SIGTERM stop safely, at a sample's boundary
+    old_int, old_term = signal.signal(signal.SIGINT, stop), signal.signal(signal.SIGTERM, stop)
     res: RunResult | None = None
     try:
-        res = Executor(plan, backend, log=log, observer=observer, until=args.until,
-                       continuous=args.continuous, realtime=args.realtime or view is not None).run()
+        res = ex.run()
     finally:
-        signal.signal(signal.SIGTERM, old)
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
         close = getattr(display, "close", None)
         if close:
             close(res)  # the live display's last frame is the run's end (None: it did not end)
