@@ -28,6 +28,8 @@ from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+import numpy as np  # noqa: E402 (after the BLAS thread count)
+
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -84,6 +86,41 @@ def case(name: str, source: str, width: str, n: int, loop_n: int, workers: int) 
     print(f"  ratio per trajectory (wall, batch on {workers} cores vs loop on 1): {per_loop / per_batch:6.1f}x")
     print(f"  ratio per core (cpu per trajectory):                             {per_loop / (cpu / n):6.1f}x")
     print(f"  verdict {v.successes}/{v.samples}; statuses of the {loop_n} looped samples agree: {agree}/{loop_n}")
+    m = min(n, 2000)
+    share, per_traj, evals = integration_share(plan, pert, m)
+    print(f"  one chunk of {m} in this process: the integration (the compiled core: the single run's own "
+          f"arithmetic, {evals:.2f} evaluations of the vector field per sample) is {share:.0%} of it, "
+          f"{per_traj * 1e3:.3f} ms per trajectory; while the batch integrates as a single run does, "
+          f"its per-core ratio cannot exceed {per_loop / per_traj:.0f}x")
+
+
+def integration_share(plan: object, pert: Perturbations, n: int) -> tuple[float, float, float]:
+    """One chunk of ``n`` samples in this process: the fraction of its CPU time spent in the batch
+    integrator, that time per trajectory, and the evaluations of the vector field per trajectory
+    and sample (the compiled core counts them)."""
+    from dmdl.automaton.batch import BatchExecutor, Sensor
+
+    x0 = np.array([sample_setup(plan, pert, 1, k)[0] for k in range(n)])
+    ex = BatchExecutor(plan, n, x0=x0, sensor=Sensor(0.0, None))
+    integ = ex.integrator
+    inner = integ.sample
+    spent = [0.0, 0]
+
+    def timed(*args: object) -> object:
+        c = time.process_time()
+        try:
+            return inner(*args)
+        finally:
+            spent[0] += time.process_time() - c
+            spent[1] += len(args[4])  # rows
+
+    integ.sample = timed  # type: ignore[method-assign]
+    c0 = time.process_time()
+    ex.run()
+    total = time.process_time() - c0
+    core = getattr(integ, "_c", None)
+    evals = core.n_evals / spent[1] if core is not None and spent[1] else float("nan")
+    return spent[0] / total, spent[0] / n, evals
 
 
 def main() -> None:
