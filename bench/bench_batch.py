@@ -88,21 +88,28 @@ def case(name: str, source: str, width: str, n: int, loop_n: int, workers: int) 
     print(f"  verdict {v.successes}/{v.samples}; statuses of the {loop_n} looped samples agree: {agree}/{loop_n}")
     m = min(n, 2000)
     share, per_traj, evals = integration_share(plan, pert, m)
+    _, per_row, _ = integration_share(plan, pert, m, lanes=False)
     print(f"  one chunk of {m} in this process: the integration (the compiled core: the single run's own "
           f"arithmetic, {evals:.2f} evaluations of the vector field per sample) is {share:.0%} of it, "
-          f"{per_traj * 1e3:.3f} ms per trajectory; while the batch integrates as a single run does, "
+          f"{per_traj * 1e3:.3f} ms per trajectory ({per_row * 1e3:.3f} ms row by row, "
+          f"{per_row / per_traj:.2f}x); while the batch integrates as a single run does, "
           f"its per-core ratio cannot exceed {per_loop / per_traj:.0f}x")
 
 
-def integration_share(plan: object, pert: Perturbations, n: int) -> tuple[float, float, float]:
+def integration_share(plan: object, pert: Perturbations, n: int, *,
+                      lanes: bool = True) -> tuple[float, float, float]:
     """One chunk of ``n`` samples in this process: the fraction of its CPU time spent in the batch
     integrator, that time per trajectory, and the evaluations of the vector field per trajectory
-    and sample (the compiled core counts them)."""
+    and sample (the compiled core counts them).  ``lanes=False``: the core's row loop in place of
+    its DOP853_LANES rows at a time (the same bits)."""
     from dmdl.automaton.batch import BatchExecutor, Sensor
 
     x0 = np.array([sample_setup(plan, pert, 1, k)[0] for k in range(n)])
     ex = BatchExecutor(plan, n, x0=x0, sensor=Sensor(0.0, None))
     integ = ex.integrator
+    core = getattr(integ, "_c", None)
+    if core is not None:
+        core.lanes = int(lanes)
     inner = integ.sample
     spent = [0.0, 0]
 
@@ -118,7 +125,6 @@ def integration_share(plan: object, pert: Perturbations, n: int) -> tuple[float,
     c0 = time.process_time()
     ex.run()
     total = time.process_time() - c0
-    core = getattr(integ, "_c", None)
     evals = core.n_evals / spent[1] if core is not None and spent[1] else float("nan")
     return spent[0] / total, spent[0] / n, evals
 

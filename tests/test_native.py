@@ -619,3 +619,45 @@ def test_sample_batch_is_sample_row_by_row_with_its_own_step_size_and_constants(
         it._c.sample_batch(0.0, 0.1, Y, U, np.empty_like(Y), h, np.zeros(3), np.zeros(3), P)
     with pytest.raises(TypeError, match="PARAMS"):
         it._c.sample_batch(0.0, 0.1, Y, U, np.empty_like(Y), h, np.zeros(3, dtype=np.int64), np.zeros(3), P[:2])
+
+
+@pytest.mark.parametrize("name", ["pendulum", "torus", "rotary_pendulum", "rotary_double_pendulum", "cart_double_pendulum"])
+def test_sample_batch_in_lanes_is_the_row_loop_bit_for_bit(name):
+    # sample_batch integrates a catalogue model's rows DOP853_LANES at a time (dop853_sample_rows):
+    # the row loop (lanes = 0) is the reference, to the bit, on rows that need different step
+    # counts, start without a step size, carry their own constants and fault (budget, diverged)
+    from dmdl.plants.integrate import native_model
+
+    plant = load(name)
+    spec = native_model(plant)
+    assert spec is not None
+    n, m = plant.n_states, plant.n_inputs
+    rng = np.random.default_rng(7)
+    N = 37  # four whole blocks of 8 and a part of one
+    base = np.array(spec.params, dtype=float)
+    P = base * rng.uniform(0.9, 1.1, (N, base.size)) if base.size else None
+    Y0 = rng.normal(0, 0.5, (N, n))
+    Y0[3] *= 50  # a row that needs many steps
+    Y0[11] *= 1e4  # a row beyond the divergence bound
+    U0 = rng.normal(0, 5, (N, m))
+    outcomes = {}
+    for lanes in (0, 1):
+        it = NativeIntegrator.for_plant(plant, u_max=[20.0] * m, divergence=1e3, max_steps=40)
+        it._c.lanes = lanes
+        h = np.full(N, np.nan)
+        h[::4] = 0.005  # some rows carry a step size in
+        Y, trace = Y0.copy(), []
+        for step in range(8):
+            out, st, ft = np.full((N, n), -7.0), np.zeros(N, dtype=np.int64), np.zeros(N)
+            it._c.sample_batch(step / 50, (step + 1) / 50, Y, U0, out, h, st, ft, P if step % 2 else None)
+            trace.append((out.copy(), st.copy(), ft.copy(), h.copy()))
+            Y = np.where((st == 0)[:, None], out, Y0)
+        outcomes[lanes] = (trace, it._c.n_evals, it._c.fault_t, list(it._c.last_u))
+    rows, lanes = outcomes[0], outcomes[1]
+    for a, b in zip(rows[0], lanes[0]):
+        for x, y in zip(a, b):
+            assert np.array_equal(x, y, equal_nan=True)
+    assert rows[1] == lanes[1] and rows[3] == lanes[3]  # evaluations counted, the last input kept
+    assert np.array_equal(rows[2], lanes[2], equal_nan=True)  # the integrator's last fault time
+    statuses = np.concatenate([t[1] for t in rows[0]])
+    assert (statuses == STATUS_OK).any() and (statuses != STATUS_OK).any()  # both kinds of rows ran

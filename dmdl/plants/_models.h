@@ -134,4 +134,129 @@ static const ModelSpec MODELS[N_MODELS] = {
     {"dmdl.plants.chapter5:CartDoublePendulum", f_cartdoublependulum, 6, 1, 9, "J2 I3 c k2 k3 g L1 mu2 mu3"},
 };
 
+/* Each model's field for DOP853_LANES rows at once (dop853_sample_rows()): its function
+ * above, inlined, lane by lane, so each lane has the bits of one evaluation.  Only where
+ * dop853.h is included first (the Python extension). */
+#ifdef DOP853_LANES
+static void
+f_dampedpendulum_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
+{
+    for (size_t l = 0; l < DOP853_LANES; l++) {
+        double x[2], u[1], dx[2];
+        for (int i = 0; i < 2; i++) x[i] = X[i * DOP853_LANES + l];
+        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
+        f_dampedpendulum(k + l * ks, x, u, dx);
+        for (int i = 0; i < 2; i++) DX[i * DOP853_LANES + l] = dx[i];
+    }
+}
+
+static void
+f_doubleintegrator_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
+{
+    for (size_t l = 0; l < DOP853_LANES; l++) {
+        double x[2], u[1], dx[2];
+        for (int i = 0; i < 2; i++) x[i] = X[i * DOP853_LANES + l];
+        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
+        f_doubleintegrator(k + l * ks, x, u, dx);
+        for (int i = 0; i < 2; i++) DX[i * DOP853_LANES + l] = dx[i];
+    }
+}
+
+static void
+f_torus_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
+{
+    for (size_t l = 0; l < DOP853_LANES; l++) {
+        double x[2], u[2], dx[2];
+        for (int i = 0; i < 2; i++) x[i] = X[i * DOP853_LANES + l];
+        for (int j = 0; j < 2; j++) u[j] = U[j * DOP853_LANES + l];
+        f_torus(k + l * ks, x, u, dx);
+        for (int i = 0; i < 2; i++) DX[i * DOP853_LANES + l] = dx[i];
+    }
+}
+
+static void
+f_analogcounter_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
+{
+    for (size_t l = 0; l < DOP853_LANES; l++) {
+        double x[1], u[1], dx[1];
+        for (int i = 0; i < 1; i++) x[i] = X[i * DOP853_LANES + l];
+        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
+        f_analogcounter(k + l * ks, x, u, dx);
+        for (int i = 0; i < 1; i++) DX[i * DOP853_LANES + l] = dx[i];
+    }
+}
+
+static void
+f_cartpendulum_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
+{
+    for (size_t l = 0; l < DOP853_LANES; l++) {
+        double x[4], u[1], dx[4];
+        for (int i = 0; i < 4; i++) x[i] = X[i * DOP853_LANES + l];
+        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
+        f_cartpendulum(k + l * ks, x, u, dx);
+        for (int i = 0; i < 4; i++) DX[i * DOP853_LANES + l] = dx[i];
+    }
+}
+
+static void
+f_rotarypendulum_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
+{
+    for (size_t l = 0; l < DOP853_LANES; l++) {
+        double x[4], u[1], dx[4];
+        for (int i = 0; i < 4; i++) x[i] = X[i * DOP853_LANES + l];
+        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
+        f_rotarypendulum(k + l * ks, x, u, dx);
+        for (int i = 0; i < 4; i++) DX[i * DOP853_LANES + l] = dx[i];
+    }
+}
+
+static void
+f_rotarydoublependulum_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
+{
+    for (size_t l = 0; l < DOP853_LANES; l++) {
+        double x[6], u[1], dx[6];
+        for (int i = 0; i < 6; i++) x[i] = X[i * DOP853_LANES + l];
+        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
+        f_rotarydoublependulum(k + l * ks, x, u, dx);
+        for (int i = 0; i < 6; i++) DX[i * DOP853_LANES + l] = dx[i];
+    }
+}
+
+static void
+f_ballbeamcart_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
+{
+    for (size_t l = 0; l < DOP853_LANES; l++) {
+        double x[6], u[1], dx[6];
+        for (int i = 0; i < 6; i++) x[i] = X[i * DOP853_LANES + l];
+        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
+        f_ballbeamcart(k + l * ks, x, u, dx);
+        for (int i = 0; i < 6; i++) DX[i * DOP853_LANES + l] = dx[i];
+    }
+}
+
+static void
+f_cartdoublependulum_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
+{
+    for (size_t l = 0; l < DOP853_LANES; l++) {
+        double x[6], u[1], dx[6];
+        for (int i = 0; i < 6; i++) x[i] = X[i * DOP853_LANES + l];
+        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
+        f_cartdoublependulum(k + l * ks, x, u, dx);
+        for (int i = 0; i < 6; i++) DX[i * DOP853_LANES + l] = dx[i];
+    }
+}
+
+static const dop853_rhs_lanes MODEL_LANES[N_MODELS] = {
+    f_dampedpendulum_lanes,
+    f_doubleintegrator_lanes,
+    f_torus_lanes,
+    f_analogcounter_lanes,
+    f_cartpendulum_lanes,
+    f_rotarypendulum_lanes,
+    f_rotarydoublependulum_lanes,
+    f_ballbeamcart_lanes,
+    f_cartdoublependulum_lanes,
+};
+#endif /* DOP853_LANES */
+
 #endif /* DMDL_MODELS_H */

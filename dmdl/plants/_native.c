@@ -67,6 +67,7 @@ enum {
 typedef struct {
     PyObject_HEAD
     int model;
+    int lanes;                 /* sample_batch(): DOP853_LANES rows at a time where it can (1) */
     int n_params;
     double params[MAX_PARAMS]; /* the model's constants (core.k points here) */
     dop853 core;               /* the integrator: settings, counters, buffers */
@@ -263,6 +264,7 @@ Integrator_new(PyTypeObject *type, PyObject *args, PyObject *kwds)
     Integrator *self = (Integrator *)type->tp_alloc(type, 0); /* zeroed: dealloc is safe from here */
     if (self == NULL) return NULL;
     self->model = model;
+    self->lanes = 1;
     self->n_params = n_params;
     memcpy(self->params, pv, sizeof pv);
     int st = dop853_init(&self->core, n, m, f, self->params, NULL);
@@ -430,7 +432,18 @@ Integrator_sample_batch(Integrator *self, PyObject *const *args, Py_ssize_t narg
         const double h_own = s->h;
         const int has_own = s->has_h;
         int abort_st = 0;
-        for (Py_ssize_t i = 0; i < k; i++) {
+        /* a catalogue model's rows DOP853_LANES at a time (the same bits as the row loop below) */
+        const dop853_rhs_lanes fl = self->lanes && self->model >= 0 && self->model < N_MODELS ? MODEL_LANES[self->model]
+                                                                                               : NULL;
+        Py_ssize_t i0 = 0;
+        if (fl != NULL && t1 > t0 && n <= DOP853_LANES_MAX_N && m <= DOP853_LANES_MAX_M && k > 0) {
+            int r = dop853_sample_rows(s, fl, t0, t1, (size_t)k, Y, U, P, (size_t)self->n_params, O, H, ST, FT);
+            if (r == DOP853_OK)
+                i0 = k;
+            else if (r != DOP853_EINVAL)
+                abort_st = r;
+        }
+        for (Py_ssize_t i = i0; i < k && abort_st == 0; i++) {
             s->k = P ? P + i * self->n_params : k_own;
             s->has_h = !isnan(H[i]);
             s->h = s->has_h ? H[i] : 0.0;
@@ -607,6 +620,9 @@ static PyGetSetDef Integrator_getset[] = {
 
 static PyMemberDef Integrator_members[] = {
     {"model_id", T_INT, offsetof(Integrator, model), READONLY, "the native model id"},
+    {"lanes", T_INT, offsetof(Integrator, lanes), 0,
+     "sample_batch(): integrate a catalogue model's rows DOP853_LANES at a time (1, the default) or "
+     "one by one (0); the same bits either way"},
     {"n", T_INT, offsetof(Integrator, core.n), READONLY, "number of states"},
     {"m", T_INT, offsetof(Integrator, core.m), READONLY, "number of inputs"},
     {"rtol", T_DOUBLE, offsetof(Integrator, core.rtol), 0, "relative tolerance"},

@@ -163,13 +163,15 @@ def generate_catalogue() -> str:
         "#define DMDL_MODELS_H",
         "",
     ]
-    rows = []
+    rows, lanes, lane_rows = [], [], []
     for key, (name, plant) in seen.items():
         tr = _trace_plant(plant)
         ident = _c_ident(key)
         consts = " ".join(tr.constants)
         parts.append(c_function(ident, tr, f"{key} ({plant.source}); k = ({', '.join(tr.constants)})"))
         rows.append(f'    {{"{key}", {ident}, {tr.n}, {tr.m}, {len(tr.constants)}, "{consts}"}},')
+        lanes.append(_lanes_function(ident, tr.n, tr.m))
+        lane_rows.append(f"    {ident}_lanes,")
     parts += [
         "#define N_MODELS " + str(len(rows)),
         "",
@@ -177,10 +179,39 @@ def generate_catalogue() -> str:
         *rows,
         "};",
         "",
+        "/* Each model's field for DOP853_LANES rows at once (dop853_sample_rows()): its function",
+        " * above, inlined, lane by lane, so each lane has the bits of one evaluation.  Only where",
+        " * dop853.h is included first (the Python extension). */",
+        "#ifdef DOP853_LANES",
+        *lanes,
+        "static const dop853_rhs_lanes MODEL_LANES[N_MODELS] = {",
+        *lane_rows,
+        "};",
+        "#endif /* DOP853_LANES */",
+        "",
         "#endif /* DMDL_MODELS_H */",
         "",
     ]
     return "\n".join(parts)
+
+
+def _lanes_function(ident: str, n: int, m: int) -> str:
+    """The C text of ``ident``'s field for DOP853_LANES rows in columns (dop853.h)."""
+    mu = max(m, 1)
+    return "\n".join([
+        "static void",
+        f"{ident}_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)",
+        "{",
+        "    for (size_t l = 0; l < DOP853_LANES; l++) {",
+        f"        double x[{n}], u[{mu}], dx[{n}];",
+        f"        for (int i = 0; i < {n}; i++) x[i] = X[i * DOP853_LANES + l];",
+        f"        for (int j = 0; j < {m}; j++) u[j] = U[j * DOP853_LANES + l];" if m else "        u[0] = 0.0;",
+        f"        {ident}(k + l * ks, x, u, dx);",
+        f"        for (int i = 0; i < {n}; i++) DX[i * DOP853_LANES + l] = dx[i];",
+        "    }",
+        "}",
+        "",
+    ])
 
 
 def main(argv: list[str] | None = None) -> int:

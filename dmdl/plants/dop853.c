@@ -408,3 +408,211 @@ dop853_sample_keep(dop853 *s, double t0, double t1, const double *y0, const doub
     memcpy(s->u_last, s->u_work, (size_t)m * sizeof(double));
     return DOP853_OK;
 }
+
+/* ---------------------------------------------------------------------------------------- */
+/* many rows at once                                                                        */
+/* ---------------------------------------------------------------------------------------- */
+
+#define LN DOP853_LANES
+#define MAXN DOP853_LANES_MAX_N
+#define MAXM DOP853_LANES_MAX_M
+#define MAXK 16 /* constants per row copied into the lanes' own buffer */
+
+int
+dop853_sample_rows(dop853 *s, dop853_rhs_lanes fl, double t0, double t1, size_t rows, const double *Y,
+                   const double *U, const double *P, size_t np, double *OUT, double *H, long long *ST,
+                   double *FT)
+{
+    const int n = s->n, m = s->m;
+    if (!(t1 > t0) || n > MAXN || m > MAXM || fl == NULL || (P != NULL && np > MAXK)) return DOP853_EINVAL;
+    const double rtol = s->rtol, atol = s->atol;
+    const double *k_own = s->k;
+    const double h_own = s->h;
+    const int has_own = s->has_h;
+    const double span = t1 - t0;
+    const double h_cap = span > 0 ? py_min(s->max_step, 4.0 * span) : s->max_step;
+    const double t_end = t1 - 1e-14 * py_max(1.0, fabs(t1));
+    const size_t ks = P != NULL ? np : 0;
+    const size_t col = (size_t)n * LN; /* doubles in one vector of all lanes */
+    double cur_ft = s->fault_t;
+    int ret = DOP853_OK;
+
+    /* the lanes' vectors, in columns (lane l of coordinate i at i * LN + l) */
+    double y[MAXN * LN], yn[MAXN * LN], fy[MAXN * LN], fn[MAXN * LN], ys[MAXN * LN];
+    double K[(N_STAGES + 1) * MAXN * LN], uw[(MAXM > 0 ? MAXM : 1) * LN], kbuf[MAXK * LN];
+    double t[LN], habs[LN], hentry[LN], hh[LN], lft[LN], e5[LN], e3[LN];
+    long long att[LN];
+    int act[LN], last[LN], st[LN];
+
+    for (size_t r0 = 0; r0 < rows && ret == DOP853_OK; r0 += LN) {
+        const size_t w = rows - r0 < LN ? rows - r0 : LN;
+        /* load the block; the lanes past its end repeat its last row (computed, never used) */
+        for (size_t l = 0; l < LN; l++) {
+            const size_t src = r0 + (l < w ? l : w - 1);
+            for (int i = 0; i < n; i++) y[i * LN + l] = Y[src * (size_t)n + i];
+            for (int j = 0; j < m; j++) uw[j * LN + l] = np_clip(U[src * (size_t)m + j], -s->u_max[j], s->u_max[j]);
+            if (P != NULL)
+                for (size_t c = 0; c < np; c++) kbuf[l * np + c] = P[src * np + c];
+        }
+        const double *kb = P != NULL ? kbuf : k_own;
+        s->calls += w;
+        fl(kb, ks, y, uw, fy);
+        s->n_evals += (long long)w;
+        for (size_t l = 0; l < LN; l++) {
+            act[l] = l < w;
+            st[l] = DOP853_OK;
+            t[l] = t0;
+            hh[l] = 0.0;
+            last[l] = 0;
+            att[l] = 0;
+            if (!act[l]) {
+                habs[l] = hentry[l] = 0.0;
+                continue;
+            }
+            double hl = H[r0 + l];
+            if (isnan(hl)) {
+                /* the starting step, with the scalar field (as dop853_advance) */
+                double yl[MAXN], fl0[MAXN], ul[MAXM > 0 ? MAXM : 1];
+                for (int i = 0; i < n; i++) {
+                    yl[i] = y[i * LN + l];
+                    fl0[i] = fy[i * LN + l];
+                }
+                for (int j = 0; j < m; j++) ul[j] = uw[j * LN + l];
+                s->k = P != NULL ? kbuf + l * np : k_own;
+                hl = initial_step(s, yl, fl0, ul, span);
+                s->k = k_own;
+            }
+            hentry[l] = hl;
+            habs[l] = py_min(hl, h_cap);
+        }
+        int any = w > 0;
+        while (any) {
+            for (size_t l = 0; l < LN; l++) {
+                if (act[l]) {
+                    last[l] = t[l] + habs[l] >= t_end;
+                    hh[l] = last[l] ? (t1 - t[l]) : habs[l];
+                }
+                else
+                    hh[l] = 0.0; /* a lane that waits: its numbers are computed and dropped */
+            }
+            /* one Dormand-Prince 8(5,3) step in every lane, dop853_advance()'s arithmetic */
+            memcpy(K, fy, col * sizeof(double));
+            for (int sg = 1; sg < N_STAGES; sg++) {
+                const double *a = DOP_A[sg];
+                for (int i = 0; i < n; i++)
+                    for (size_t l = 0; l < LN; l++) {
+                        double acc = 0.0;
+                        for (int j = 0; j < sg; j++) acc += a[j] * K[(size_t)j * col + i * LN + l];
+                        ys[i * LN + l] = y[i * LN + l] + hh[l] * acc;
+                    }
+                fl(kb, ks, ys, uw, K + (size_t)sg * col);
+            }
+            for (int i = 0; i < n; i++)
+                for (size_t l = 0; l < LN; l++) {
+                    double acc = 0.0;
+                    for (int j = 0; j < N_STAGES; j++) acc += DOP_B[j] * K[(size_t)j * col + i * LN + l];
+                    yn[i * LN + l] = y[i * LN + l] + hh[l] * acc;
+                }
+            fl(kb, ks, yn, uw, fn);
+            memcpy(K + (size_t)N_STAGES * col, fn, col * sizeof(double));
+            for (size_t l = 0; l < LN; l++) e5[l] = e3[l] = 0.0;
+            for (int i = 0; i < n; i++)
+                for (size_t l = 0; l < LN; l++) {
+                    const double sc = atol + np_maximum(fabs(y[i * LN + l]), fabs(yn[i * LN + l])) * rtol;
+                    double a5 = 0.0, a3 = 0.0;
+                    for (int j = 0; j <= N_STAGES; j++) {
+                        a5 += DOP_E5[j] * K[(size_t)j * col + i * LN + l];
+                        a3 += DOP_E3[j] * K[(size_t)j * col + i * LN + l];
+                    }
+                    a5 /= sc;
+                    a3 /= sc;
+                    e5[l] += a5 * a5;
+                    e3[l] += a3 * a3;
+                }
+            /* each lane's acceptance and step size, as dop853_advance() decides them */
+            any = 0;
+            for (size_t l = 0; l < w; l++) {
+                if (!act[l]) continue;
+                s->n_evals += N_STAGES;
+                const double h = hh[l];
+                const double denom = (e5[l] + 0.01 * e3[l]) * n;
+                const double err = fabs(h) * e5[l] / sqrt(denom > 0.0 ? denom : 1.0);
+                if (!isfinite(err)) {
+                    lft[l] = t[l];
+                    st[l] = DOP853_NONFINITE_ERROR;
+                    act[l] = 0;
+                    continue;
+                }
+                if (err <= 1.0) {
+                    const double factor = err == 0 ? MAX_FACTOR : py_min(MAX_FACTOR, SAFETY * pow(err, ERR_EXP));
+                    if (!last[l])
+                        habs[l] = py_min(habs[l] * factor, h_cap);
+                    else if (err > 0)
+                        habs[l] = py_min(py_max(habs[l], h) * factor, h_cap);
+                    t[l] = last[l] ? t1 : t[l] + h;
+                    for (int i = 0; i < n; i++) {
+                        y[i * LN + l] = yn[i * LN + l];
+                        fy[i * LN + l] = fn[i * LN + l];
+                    }
+                }
+                else {
+                    habs[l] *= py_max(MIN_FACTOR, SAFETY * pow(err, ERR_EXP));
+                    if (habs[l] < 1e-12 * py_max(1.0, fabs(t[l]))) {
+                        lft[l] = t[l];
+                        st[l] = DOP853_STEP_TOO_SMALL;
+                        act[l] = 0;
+                        continue;
+                    }
+                }
+                if (++att[l] > s->max_steps) {
+                    lft[l] = t[l];
+                    st[l] = DOP853_STEP_BUDGET;
+                    act[l] = 0;
+                    continue;
+                }
+                if (s->stop != NULL && s->stop_every > 0 && att[l] % s->stop_every == 0 && s->stop(s->stop_ctx)) {
+                    ret = DOP853_INTERRUPTED;
+                    break;
+                }
+                act[l] = t[l] < t1;
+                any |= act[l];
+            }
+            if (ret != DOP853_OK) break;
+        }
+        if (ret != DOP853_OK) break;
+        /* the rows' results, in order, as dop853_sample_keep() and the row loop give them */
+        for (size_t l = 0; l < w; l++) {
+            const size_t row = r0 + l;
+            if (st[l] != DOP853_OK) {
+                H[row] = hentry[l];
+                cur_ft = lft[l];
+                ST[row] = st[l];
+                FT[row] = cur_ft;
+                continue;
+            }
+            H[row] = habs[l];
+            int status = DOP853_OK;
+            double big = 0.0;
+            for (int i = 0; i < n; i++) {
+                const double v = y[i * LN + l];
+                if (!isfinite(v)) {
+                    status = DOP853_NONFINITE_STATE;
+                    break;
+                }
+                if (fabs(v) > big) big = fabs(v);
+            }
+            if (status == DOP853_OK && big > s->divergence) status = DOP853_DIVERGED;
+            if (status == DOP853_OK) {
+                for (int i = 0; i < n; i++) OUT[row * (size_t)n + i] = y[i * LN + l];
+                for (int j = 0; j < m; j++) s->u_last[j] = uw[j * LN + l];
+            }
+            ST[row] = status;
+            FT[row] = cur_ft;
+        }
+    }
+    s->fault_t = cur_ft;
+    s->k = k_own;
+    s->h = h_own;
+    s->has_h = has_own;
+    return ret;
+}

@@ -160,6 +160,35 @@ int dop853_sample(dop853 *s, double t0, double t1, const double *y0, const doubl
 int dop853_sample_keep(dop853 *s, double t0, double t1, const double *y0, const double *u, int keep,
                        double *out);
 
+/* ---- many rows at once (the batch engine) ------------------------------------------------ */
+
+/* Rows integrated side by side by dop853_sample_rows(), and the largest state and input sizes
+ * it takes (larger models go row by row through dop853_sample_keep()). */
+#define DOP853_LANES 8
+#define DOP853_LANES_MAX_N 8
+#define DOP853_LANES_MAX_M 4
+
+/* The vector field of DOP853_LANES rows at once, in columns: lane l's state is
+ * x[i * DOP853_LANES + l] (i < n), its input u[j * DOP853_LANES + l] (j < m), its constants
+ * k + l * kstride; dx is laid out as x.  Every lane is evaluated, used or not.  Each lane must
+ * give the bits f gives for it alone (the generated block of a catalogue model calls f). */
+typedef void (*dop853_rhs_lanes)(const double *k, size_t kstride, const double *x, const double *u, double *dx);
+
+/* dop853_sample_keep(s, t0, t1, Y[i], U[i], 0, OUT[i]) for rows i < rows, each its own
+ * integrator: with the constants P + i * np (P NULL: s's own), the carried step size H[i] (NaN:
+ * none yet; updated as the row loop of the binding updates it), its status in ST[i] and the
+ * fault time s->fault_t holds after it in FT[i].  The same bits as that row loop, row for row:
+ * DOP853_LANES rows go through each step together (lanes that finished their interval wait),
+ * with the arithmetic of dop853_advance() in each lane and fl for the vector field (f, the
+ * scalar field, for a starting step).  Y, OUT: rows x n; U: rows x m; row-major.  Needs
+ * t1 > t0, n <= DOP853_LANES_MAX_N and m <= DOP853_LANES_MAX_M (else DOP853_EINVAL, nothing
+ * done).  s->k, s->h and s->has_h are left as they were; n_evals, calls, fault_t and u_last
+ * advance as the row loop advances them.  Returns DOP853_OK or DOP853_INTERRUPTED (the stop
+ * callback; the rows' results are then incomplete). */
+int dop853_sample_rows(dop853 *s, dop853_rhs_lanes fl, double t0, double t1, size_t rows, const double *Y,
+                       const double *U, const double *P, size_t np, double *OUT, double *H, long long *ST,
+                       double *FT);
+
 /* The vector field at one point: dx = f(x, u; k) (n, m, n values).  dx may alias x or u.  Not
  * counted in n_evals. */
 void dop853_eval(dop853 *s, const double *x, const double *u, double *dx);
