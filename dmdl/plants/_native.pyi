@@ -31,6 +31,9 @@ class Integrator:
     #: the step size carried into the next interval (None before the first call)
     h: float | None
     n_evals: int
+    #: sample_batch(): a catalogue model's rows DOP853_LANES at a time (1) or one by one (0);
+    #: the same bits either way
+    lanes: int
 
     def __new__(cls, model_id: int, params: Sequence[float], n: int, m: int, rtol: float = 1e-9,
                 atol: float = 1e-11, max_step: float = ..., u_max: Sequence[float] | None = None,
