@@ -87,9 +87,11 @@ def case(name: str, source: str, width: str, n: int, loop_n: int, workers: int) 
     print(f"  ratio per core (cpu per trajectory):                             {per_loop / (cpu / n):6.1f}x")
     print(f"  verdict {v.successes}/{v.samples}; statuses of the {loop_n} looped samples agree: {agree}/{loop_n}")
     m = min(n, 2000)
-    share, per_traj, evals = integration_share(plan, pert, m)
-    _, per_row, _ = integration_share(plan, pert, m, lanes=False)
-    print(f"  one chunk of {m} in this process: the integration (the compiled core: the single run's own "
+    # interleaved, the best of three of each: this machine's speed drifts within seconds
+    runs = [(integration_share(plan, pert, m), integration_share(plan, pert, m, lanes=False)) for _ in range(3)]
+    share, per_traj, evals = min((r[0] for r in runs), key=lambda r: r[1])
+    per_row = min(r[1][1] for r in runs)
+    print(f"  one chunk of {m} in this process (best of 3): the integration (the compiled core: the single run's own "
           f"arithmetic, {evals:.2f} evaluations of the vector field per sample) is {share:.0%} of it, "
           f"{per_traj * 1e3:.3f} ms per trajectory ({per_row * 1e3:.3f} ms row by row, "
           f"{per_row / per_traj:.2f}x); while the batch integrates as a single run does, "

@@ -368,7 +368,7 @@ class BatchExecutor:
                              f"t = {t:.4f} s: {msg}", t, self.X[r], None)
 
     def _groups(self, rows: NDArray) -> list[tuple[int, NDArray]]:
-        atoms = self.atom[rows]
+        atoms = _at(self.atom, rows)
         if atoms.size and (atoms == atoms[0]).all():
             return [(int(atoms[0]), rows)]
         return [(int(a), rows[atoms == a]) for a in np.unique(atoms)]
@@ -438,7 +438,7 @@ class BatchExecutor:
         rows = self._rows()
         # 1. invariant: a finite state, and each hold in (or on its way into) its region
         X = self.X
-        if not np.isfinite(X[rows]).all():
+        if not np.isfinite(_at(X, rows)).all():
             bad = ~np.all(np.isfinite(X[rows]), axis=1)
             for r in rows[bad].tolist():
                 self._record(r, "non-finite", "the state is not finite", t, X[r], None)
