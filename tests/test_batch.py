@@ -185,3 +185,31 @@ def test_a_batch_hold_starts_as_the_scalar_law_chooses():
         np.testing.assert_allclose(ctrl.bias[k], law._bias, rtol=0, atol=1e-12)
         np.testing.assert_array_equal(ctrl.center[k], law._center)
     assert 0 < caught < len(X)  # both paths ran
+
+
+@pytest.mark.parametrize("name", ["swingup.chor", "double_uu.chor", "cart_swingup.chor"])
+def test_a_batch_region_guard_is_the_scalar_guard_margin(name):
+    # region_margin's array form of guard_margin (the hot guard of every hold in a batch), for a
+    # certified region and its linear region L, against the scalar guard row by row: equal to
+    # rounding (the row sums are the same additions; the scalar's dot products may order theirs
+    # otherwise), on states near the point, far from it and on other turns of the angles
+    from dmdl.automaton.vguards import region_margin
+    from dmdl.control.certify import CertifiedRegion
+
+    plan = check_file(SCRIPTS / name).plan
+    rng = np.random.default_rng(5)
+    tried = 0
+    for a in plan.atoms:
+        region = a.make_controller().region if a.kind == "hold" else None
+        if not isinstance(region, CertifiedRegion) or region.empty:
+            continue
+        for reg in (region, region.linear):
+            c = np.asarray(reg.center, dtype=float)
+            X = c + rng.normal(size=(600, c.size)) * rng.choice([1e-3, 0.1, 3.0], size=(600, 1))
+            X[::7, np.flatnonzero(reg.angles)] += 2 * np.pi * rng.integers(-2, 3, size=(len(X[::7]), 1))
+            want = np.array([reg.guard_margin(np.ascontiguousarray(x)) for x in X])
+            got = region_margin(reg)(X)
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(want)))))
+            assert (want >= 0).any() and (want < 0).any()  # inside and outside both tested
+            tried += 1
+    assert tried >= 2

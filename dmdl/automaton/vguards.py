@@ -198,6 +198,26 @@ class _Not(_Composite):
         return ~f
 
 
+def _quadratic(X: NDArray, c: NDArray, ang_i: list[int], MT: NDArray) -> tuple[NDArray, NDArray]:
+    """``dx' M dx`` per row of ``X (k, n)`` and ``dx``: ``dx = X - c`` with the angles ``ang_i``
+    wrapped to ``[-pi, pi)``, ``MT = M'``.  The hot path of every hold's region guard, so each
+    step works on contiguous columns: a third less time than the plain expression
+    ``np.sum((dx @ M.T) * dx, axis=1)``, whose row sums it adds in the same order."""
+    dx = X - c
+    for i in ang_i:
+        col = dx[:, i].copy()
+        col += _PI
+        np.remainder(col, _TAU, out=col)
+        col -= _PI
+        dx[:, i] = col
+    p = dx @ MT
+    p *= dx
+    q = p[:, 0].copy()
+    for j in range(1, p.shape[1]):
+        q += p[:, j]
+    return q, dx
+
+
 def region_margin(region: Any) -> Any:
     """``region.guard_margin`` on a batch ``X (k, n) -> (k,)``: the closed forms of
     :meth:`dmdl.control.certify.CertifiedRegion.guard_margin` and
@@ -207,22 +227,10 @@ def region_margin(region: Any) -> Any:
 
     if isinstance(region, CertifiedRegion) and not region.empty:
         M, r0, ang, c0 = region._fast
-        ang_i = list(ang)
-
-        MT = np.ascontiguousarray(M.T)
+        MT, ang_i = np.ascontiguousarray(M.T), list(ang)
 
         def certified(X: NDArray) -> NDArray:
-            # the same operations as the expression (r0 - sqrt(max(dx' M dx, 0))) / r0, in place
-            # on fresh temporaries (the hot guard of every hold: a third less time)
-            dx = X - c0
-            for i in ang_i:
-                col = dx[:, i]
-                col += _PI
-                np.remainder(col, _TAU, out=col)
-                col -= _PI
-            p = dx @ MT
-            p *= dx
-            q = p.sum(axis=1)  # dx' M dx per row (M.dot(dx).dot(dx))
+            q = _quadratic(X, c0, ang_i, MT)[0]
             np.maximum(q, 0.0, out=q)
             np.sqrt(q, out=q)
             m = r0 - q
@@ -234,15 +242,12 @@ def region_margin(region: Any) -> Any:
             and (region.stationary is None or region.stationary.kind == "line")):
         region.guard_margin(np.asarray(region.center, dtype=float))  # builds region._fast
         M, r0, ang, c = region._fast
-        ang_i = list(ang)
+        MT, ang_i = np.ascontiguousarray(M.T), list(ang)
         limit = region.limit
         box = getattr(region, "_box_scale", None)
 
         def linear(X: NDArray) -> NDArray:
-            dx = X - c
-            if ang_i:
-                dx[:, ang_i] = (dx[:, ang_i] + _PI) % _TAU - _PI
-            q = np.sum((dx @ M.T) * dx, axis=1)
+            q, dx = _quadratic(X, c, ang_i, MT)
             m = r0 - np.sqrt(np.maximum(q, 0.0))
             if limit is not None:
                 m = np.minimum(m, np.min(box * (limit - np.abs(dx)), axis=1))
