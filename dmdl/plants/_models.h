@@ -138,113 +138,27 @@ static const ModelSpec MODELS[N_MODELS] = {
  * above, inlined, lane by lane, so each lane has the bits of one evaluation.  Only where
  * dop853.h is included first (the Python extension). */
 #ifdef DOP853_LANES
-static void
-f_dampedpendulum_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
-{
-    for (size_t l = 0; l < DOP853_LANES; l++) {
-        double x[2], u[1], dx[2];
-        for (int i = 0; i < 2; i++) x[i] = X[i * DOP853_LANES + l];
-        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
-        f_dampedpendulum(k + l * ks, x, u, dx);
-        for (int i = 0; i < 2; i++) DX[i * DOP853_LANES + l] = dx[i];
+#define DMDL_LANES(f, N, M)                                                                \
+    static void f##_lanes(const double *k, size_t ks, const double *X, const double *U,    \
+                          double *DX)                                                    \
+    {                                                                                    \
+        for (size_t l = 0; l < DOP853_LANES; l++) {                                      \
+            double x[N], u[(M) > 0 ? (M) : 1] = {0.0}, dx[N];                            \
+            for (int i = 0; i < (N); i++) x[i] = X[i * DOP853_LANES + l];                \
+            for (int j = 0; j < (M); j++) u[j] = U[j * DOP853_LANES + l];                \
+            f(k + l * ks, x, u, dx);                                                     \
+            for (int i = 0; i < (N); i++) DX[i * DOP853_LANES + l] = dx[i];              \
+        }                                                                                \
     }
-}
-
-static void
-f_doubleintegrator_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
-{
-    for (size_t l = 0; l < DOP853_LANES; l++) {
-        double x[2], u[1], dx[2];
-        for (int i = 0; i < 2; i++) x[i] = X[i * DOP853_LANES + l];
-        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
-        f_doubleintegrator(k + l * ks, x, u, dx);
-        for (int i = 0; i < 2; i++) DX[i * DOP853_LANES + l] = dx[i];
-    }
-}
-
-static void
-f_torus_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
-{
-    for (size_t l = 0; l < DOP853_LANES; l++) {
-        double x[2], u[2], dx[2];
-        for (int i = 0; i < 2; i++) x[i] = X[i * DOP853_LANES + l];
-        for (int j = 0; j < 2; j++) u[j] = U[j * DOP853_LANES + l];
-        f_torus(k + l * ks, x, u, dx);
-        for (int i = 0; i < 2; i++) DX[i * DOP853_LANES + l] = dx[i];
-    }
-}
-
-static void
-f_analogcounter_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
-{
-    for (size_t l = 0; l < DOP853_LANES; l++) {
-        double x[1], u[1], dx[1];
-        for (int i = 0; i < 1; i++) x[i] = X[i * DOP853_LANES + l];
-        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
-        f_analogcounter(k + l * ks, x, u, dx);
-        for (int i = 0; i < 1; i++) DX[i * DOP853_LANES + l] = dx[i];
-    }
-}
-
-static void
-f_cartpendulum_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
-{
-    for (size_t l = 0; l < DOP853_LANES; l++) {
-        double x[4], u[1], dx[4];
-        for (int i = 0; i < 4; i++) x[i] = X[i * DOP853_LANES + l];
-        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
-        f_cartpendulum(k + l * ks, x, u, dx);
-        for (int i = 0; i < 4; i++) DX[i * DOP853_LANES + l] = dx[i];
-    }
-}
-
-static void
-f_rotarypendulum_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
-{
-    for (size_t l = 0; l < DOP853_LANES; l++) {
-        double x[4], u[1], dx[4];
-        for (int i = 0; i < 4; i++) x[i] = X[i * DOP853_LANES + l];
-        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
-        f_rotarypendulum(k + l * ks, x, u, dx);
-        for (int i = 0; i < 4; i++) DX[i * DOP853_LANES + l] = dx[i];
-    }
-}
-
-static void
-f_rotarydoublependulum_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
-{
-    for (size_t l = 0; l < DOP853_LANES; l++) {
-        double x[6], u[1], dx[6];
-        for (int i = 0; i < 6; i++) x[i] = X[i * DOP853_LANES + l];
-        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
-        f_rotarydoublependulum(k + l * ks, x, u, dx);
-        for (int i = 0; i < 6; i++) DX[i * DOP853_LANES + l] = dx[i];
-    }
-}
-
-static void
-f_ballbeamcart_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
-{
-    for (size_t l = 0; l < DOP853_LANES; l++) {
-        double x[6], u[1], dx[6];
-        for (int i = 0; i < 6; i++) x[i] = X[i * DOP853_LANES + l];
-        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
-        f_ballbeamcart(k + l * ks, x, u, dx);
-        for (int i = 0; i < 6; i++) DX[i * DOP853_LANES + l] = dx[i];
-    }
-}
-
-static void
-f_cartdoublependulum_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)
-{
-    for (size_t l = 0; l < DOP853_LANES; l++) {
-        double x[6], u[1], dx[6];
-        for (int i = 0; i < 6; i++) x[i] = X[i * DOP853_LANES + l];
-        for (int j = 0; j < 1; j++) u[j] = U[j * DOP853_LANES + l];
-        f_cartdoublependulum(k + l * ks, x, u, dx);
-        for (int i = 0; i < 6; i++) DX[i * DOP853_LANES + l] = dx[i];
-    }
-}
+DMDL_LANES(f_dampedpendulum, 2, 1)
+DMDL_LANES(f_doubleintegrator, 2, 1)
+DMDL_LANES(f_torus, 2, 2)
+DMDL_LANES(f_analogcounter, 1, 1)
+DMDL_LANES(f_cartpendulum, 4, 1)
+DMDL_LANES(f_rotarypendulum, 4, 1)
+DMDL_LANES(f_rotarydoublependulum, 6, 1)
+DMDL_LANES(f_ballbeamcart, 6, 1)
+DMDL_LANES(f_cartdoublependulum, 6, 1)
 
 static const dop853_rhs_lanes MODEL_LANES[N_MODELS] = {
     f_dampedpendulum_lanes,

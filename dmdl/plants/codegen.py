@@ -183,7 +183,20 @@ def generate_catalogue() -> str:
         " * above, inlined, lane by lane, so each lane has the bits of one evaluation.  Only where",
         " * dop853.h is included first (the Python extension). */",
         "#ifdef DOP853_LANES",
+        "#define DMDL_LANES(f, N, M)                                                                \\",
+        "    static void f##_lanes(const double *k, size_t ks, const double *X, const double *U,    \\",
+        "                          double *DX)                                                    \\",
+        "    {                                                                                    \\",
+        "        for (size_t l = 0; l < DOP853_LANES; l++) {                                      \\",
+        "            double x[N], u[(M) > 0 ? (M) : 1] = {0.0}, dx[N];                            \\",
+        "            for (int i = 0; i < (N); i++) x[i] = X[i * DOP853_LANES + l];                \\",
+        "            for (int j = 0; j < (M); j++) u[j] = U[j * DOP853_LANES + l];                \\",
+        "            f(k + l * ks, x, u, dx);                                                     \\",
+        "            for (int i = 0; i < (N); i++) DX[i * DOP853_LANES + l] = dx[i];              \\",
+        "        }                                                                                \\",
+        "    }",
         *lanes,
+        "",
         "static const dop853_rhs_lanes MODEL_LANES[N_MODELS] = {",
         *lane_rows,
         "};",
@@ -196,22 +209,8 @@ def generate_catalogue() -> str:
 
 
 def _lanes_function(ident: str, n: int, m: int) -> str:
-    """The C text of ``ident``'s field for DOP853_LANES rows in columns (dop853.h)."""
-    mu = max(m, 1)
-    return "\n".join([
-        "static void",
-        f"{ident}_lanes(const double *k, size_t ks, const double *X, const double *U, double *DX)",
-        "{",
-        "    for (size_t l = 0; l < DOP853_LANES; l++) {",
-        f"        double x[{n}], u[{mu}], dx[{n}];",
-        f"        for (int i = 0; i < {n}; i++) x[i] = X[i * DOP853_LANES + l];",
-        f"        for (int j = 0; j < {m}; j++) u[j] = U[j * DOP853_LANES + l];" if m else "        u[0] = 0.0;",
-        f"        {ident}(k + l * ks, x, u, dx);",
-        f"        for (int i = 0; i < {n}; i++) DX[i * DOP853_LANES + l] = dx[i];",
-        "    }",
-        "}",
-        "",
-    ])
+    """The line of ``_models.h`` that defines ``ident``'s field for DOP853_LANES rows at once."""
+    return f"DMDL_LANES({ident}, {n}, {m})"
 
 
 def main(argv: list[str] | None = None) -> int:
