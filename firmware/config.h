@@ -109,6 +109,14 @@
 #error "ENCODER_CPR must be a power of two from 256 to 32768 (INFO's adc_bits)"
 #endif
 
+/* This build's rig_config_t (core/rig.h), as INFO reports it: the firmware's (avr/main.c) and the
+ * host test's (test/host_test.c), one initialiser for both. */
+#define RIG_CONFIG_INIT                                                                            \
+    {                                                                                              \
+        .rate_hz = RATE_HZ, .watchdog_ms = WATCHDOG_MS, .u_max = U_MAX, .travel_rad = ARM_TRAVEL_RAD, \
+        .adc_bits = ADC_BITS, .channels = 1, .name = DEVICE_NAME,                                  \
+    }
+
 #if RATE_HZ < 50 || RATE_HZ > 1000
 #error "RATE_HZ must be 50..1000"
 #endif

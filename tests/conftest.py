@@ -41,3 +41,33 @@ def run_json(script: str, tmp_path: Path, *extra: str) -> tuple[dict, list[dict[
 @pytest.fixture
 def scripts_dir() -> Path:
     return SCRIPTS
+
+
+def start_run_on(device: str, script: Path, log: Path, *extra: str) -> subprocess.Popen:
+    """``dmdl run SCRIPT --device DEVICE --json --log LOG ...`` started in the background, its
+    output unbuffered (the rig tests signal it and read its summary)."""
+    args = [sys.executable, "-m", "dmdl", "run", str(script), "--device", device, "--json", "--log", str(log),
+            *extra]
+    return subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def finish_run(proc: subprocess.Popen, timeout: float) -> tuple[str, str]:
+    """A background ``dmdl run``'s (stdout, stderr); killed, and the test failed, if it hangs."""
+    try:
+        return proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"dmdl run hung (killed after {timeout} s); stderr:\n{err}") from None
+
+
+@pytest.fixture(scope="session")
+def built_wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """dmdl's wheel, built once from this tree with pip (the packaging and view tests install it)."""
+    wheels = tmp_path_factory.mktemp("wheels")
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(ROOT)],
+                           capture_output=True, text=True, timeout=600)
+    assert build.returncode == 0, build.stderr
+    (wheel,) = wheels.glob("dmdl-*.whl")
+    return wheel

@@ -27,11 +27,9 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 import warnings
 from collections.abc import Callable, Iterator
@@ -41,7 +39,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT, SCRIPTS, read_csv
+from conftest import ROOT, SCRIPTS, finish_run, read_csv, start_run_on
 
 FIRMWARE = ROOT / "firmware"
 BUILD = FIRMWARE / "build"
@@ -300,18 +298,11 @@ def sims(tmp_path: Path) -> Iterator[Callable[..., SimRig]]:
 
 
 def start_host(device: str, log: Path, *extra: str, script: Path = SCRIPT) -> subprocess.Popen:
-    args = [sys.executable, "-m", "dmdl", "run", str(script), "--device", device, "--json", "--log", str(log), *extra]
-    return subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    return start_run_on(device, script, log, *extra)
 
 
 def finish(proc: subprocess.Popen, timeout: float = 90.0) -> tuple[str, str]:
-    try:
-        return proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-        raise AssertionError(f"dmdl run hung (killed after {timeout} s); stderr:\n{err}") from None
+    return finish_run(proc, timeout)
 
 
 def wrap(a: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from conftest import ROOT, SCRIPTS
+from conftest import SCRIPTS
 
 pytestmark = pytest.mark.slow
 
@@ -37,12 +37,8 @@ raise SystemExit(main(["check", sys.argv[2]]))
 """
 
 
-def test_wheel_installs_and_checks_a_script_outside_the_tree(tmp_path):
-    wheels = tmp_path / "wheels"
-    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(ROOT)],
-                           capture_output=True, text=True, timeout=600)
-    assert build.returncode == 0, build.stderr
-    (wheel,) = wheels.glob("dmdl-*.whl")
+def test_wheel_installs_and_checks_a_script_outside_the_tree(tmp_path, built_wheel):
+    wheel = built_wheel
     target = tmp_path / "site"
     inst = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target),
                            str(wheel)], capture_output=True, text=True, timeout=600)

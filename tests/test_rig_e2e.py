@@ -18,7 +18,6 @@ from __future__ import annotations
 import binascii
 import json
 import math
-import os
 import signal
 import struct
 import subprocess
@@ -31,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT, SCRIPTS, read_csv
+from conftest import ROOT, SCRIPTS, finish_run, read_csv, start_run_on
 from dmdl.io.emulator import RigEmulator
 
 SCRIPT = SCRIPTS / "rig_swingup.chor"
@@ -114,19 +113,11 @@ def rig(request, tmp_path) -> Iterator:
 
 
 def start_host(emu: RigEmulator, log: Path, *extra: str) -> subprocess.Popen:
-    args = [sys.executable, "-m", "dmdl", "run", str(SCRIPT), "--device", emu.path, "--baud", BAUD,
-            "--json", "--log", str(log), *extra]
-    return subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    return start_run_on(emu.path, SCRIPT, log, "--baud", BAUD, *extra)
 
 
 def finish(proc: subprocess.Popen, timeout: float = 60.0) -> tuple[str, str]:
-    try:
-        return proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, err = proc.communicate()
-        raise AssertionError(f"dmdl run hung (killed after {timeout} s); stderr:\n{err}") from None
+    return finish_run(proc, timeout)
 
 
 def strict_json(text: str) -> dict:

@@ -202,14 +202,10 @@ srv.close()
 
 
 @pytest.mark.slow
-def test_an_installed_wheel_serves_the_page_it_ships(tmp_path):
+def test_an_installed_wheel_serves_the_page_it_ships(tmp_path, built_wheel):
     import zipfile
 
-    wheels = tmp_path / "wheels"
-    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(wheels), str(ROOT)],
-                           capture_output=True, text=True, timeout=600)
-    assert build.returncode == 0, build.stderr
-    (wheel,) = wheels.glob("dmdl-*.whl")
+    wheel = built_wheel
     target = tmp_path / "site"
     with zipfile.ZipFile(wheel) as z:
         shipped = {n: z.read(n) for n in z.namelist() if n.startswith("dmdl/view/static/")}

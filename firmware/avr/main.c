@@ -68,15 +68,7 @@ static void switch_faults(uint8_t ev)
 
 int main(void)
 {
-    static const rig_config_t cfg = {
-        .rate_hz = RATE_HZ,
-        .watchdog_ms = WATCHDOG_MS,
-        .u_max = U_MAX,
-        .travel_rad = ARM_TRAVEL_RAD,
-        .adc_bits = ADC_BITS,
-        .channels = 1,
-        .name = DEVICE_NAME,
-    };
+    static const rig_config_t cfg = RIG_CONFIG_INIT;
     hw_init();
     uart_init();
     hw_set_brake_accel(stepper_accel_q(U_MAX * STEPS_PER_RAD, PROFILE_HZ));

@@ -69,15 +69,7 @@ static void motor_cb(void *ctx, uint8_t action, float u)
 
 static void reset(void)
 {
-    static const rig_config_t cfg = {
-        .rate_hz = RATE_HZ,
-        .watchdog_ms = WATCHDOG_MS,
-        .u_max = U_MAX,
-        .travel_rad = ARM_TRAVEL_RAD,
-        .adc_bits = ADC_BITS,
-        .channels = 1,
-        .name = DEVICE_NAME,
-    };
+    static const rig_config_t cfg = RIG_CONFIG_INIT;
     rig_init(&rig, &cfg, send_cb, motor_cb, NULL);
     rig_boot(&rig);
 }
