@@ -7,7 +7,7 @@ Modules are imported only when their command runs, so ``dmdl --help`` stays fast
 
 from __future__ import annotations
 
-__all__ = ["main", "EXIT_OK", "EXIT_INVALID", "EXIT_USAGE", "EXIT_FAULT", "EXIT_CUT", "EXIT_INTERRUPTED"]
+__all__ = ["main", "positive_number", "EXIT_OK", "EXIT_INVALID", "EXIT_USAGE", "EXIT_FAULT", "EXIT_CUT", "EXIT_INTERRUPTED"]
 
 import argparse
 import importlib
@@ -71,6 +71,19 @@ examples:
 exit codes: 0 ok, 1 script rejected, 2 usage error, 3 run faulted (stopped safely),
 4 run cut short by --until or the run's `for`, 130 interrupted.
 """
+
+
+def positive_number(text: str) -> float:
+    """An argparse type: a finite number > 0 (the commands' sizes, lengths and speeds)."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (v > 0 and math.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return v
 
 
 def _load(name: str) -> ModuleType | None:

@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from dmdl.cli import EXIT_OK, EXIT_USAGE
+from dmdl.cli import EXIT_OK, EXIT_USAGE, positive_number
 
 HELP = """\
 Draw a log that `dmdl run --log` saved (.csv or .jsonl) as an animation: the plant as it moves
@@ -33,16 +33,6 @@ than the script's, an output that cannot be written, ffmpeg missing for .mp4, no
 """
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
-    return v
-
-
 def _time(text: str) -> float:
     try:
         v = float(text)
@@ -61,8 +51,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="the animation: .gif (Pillow), .mp4 (ffmpeg), or .png for one frame")
     p.add_argument("--script", type=Path, metavar="SCRIPT",
                    help="the script that made the log (default: the one its run record names)")
-    p.add_argument("--speed", type=_positive, default=1.0, help="times real speed (default 1)")
-    p.add_argument("--fps", type=_positive, default=30.0, help="frames per second of the animation (default 30)")
+    p.add_argument("--speed", type=positive_number, default=1.0, help="times real speed (default 1)")
+    p.add_argument("--fps", type=positive_number, default=30.0, help="frames per second of the animation (default 30)")
     p.add_argument("--frame", type=_time, metavar="SECONDS", help="with a .png: the run time of the frame")
     p.add_argument("--force", action="store_true",
                    help="replace a file that is not an animation or picture dmdl wrote (never a symlink)")

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from dmdl.cli import EXIT_OK, EXIT_USAGE
+from dmdl.cli import EXIT_OK, EXIT_USAGE, positive_number
 
 PLANT = "rotary_pendulum"
 
@@ -47,24 +47,14 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the fit as JSON on stdout")
     p.add_argument("--plant-line-only", action="store_true",
                    help="print only the `plant rotary_pendulum(...)` line")
-    p.add_argument("--m2l2", type=_positive, metavar="KGM",
+    p.add_argument("--m2l2", type=positive_number, metavar="KGM",
                    help="the link's static moment m2l2 (kg m) kept in the plant line (default: the log's "
                         "script, else the catalogue's)")
-    p.add_argument("--l1", type=_positive, metavar="M",
+    p.add_argument("--l1", type=positive_number, metavar="M",
                    help="the arm's length L1 (m) put in the plant line (default: the log's script, else the "
                         "catalogue's)")
     p.set_defaults(handler=run)
     return p
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return v
 
 
 def _number(v: float) -> str:
