@@ -81,6 +81,30 @@ def test_the_delay_the_resolver_and_the_bound_are_applied_and_reported():
     assert d["max_abs_u"] <= 20.0  # the script's bound: the executor saturates to it
     failed = {f["sample"]: f for f in v["failures"]}
     assert (d["status"] == "completed") == (3 not in failed)
+    # each condition is applied, in the batch and in the replay: without it the runs differ
+    plain = verify(SWINGUP, "--samples", "20", "--workers", "1", "--perturb", "theta2=5deg")
+    assert plain["handoff"] != v["handoff"]
+
+    def replay(*flags: str) -> dict:
+        return json.loads(dmdl("run", SWINGUP, "--json", "--sample", "3", "--perturb", "theta2=5deg",
+                               *flags).stdout)["final_state"]
+
+    alone = replay()
+    for flags in (("--delay", "1"), ("--quantize", "12"), ("--u-max", "18")):
+        assert replay(*flags) != alone, flags
+
+
+def test_a_second_plot_to_the_same_file_replaces_the_first(tmp_path):
+    # the basin plot carries dmdl's mark (plot.save_figure), so the next --plot may replace it
+    out = tmp_path / "basin.png"
+    for _ in range(2):
+        proc = dmdl("verify", SWINGUP, "--samples", "8", "--workers", "1", "--perturb", "theta2=5deg",
+                    "--plot", str(out))
+        assert proc.returncode == 0, proc.stderr
+    out.write_bytes(b"not a plot")
+    proc = dmdl("verify", SWINGUP, "--samples", "8", "--workers", "1", "--perturb", "theta2=5deg",
+                "--plot", str(out))
+    assert proc.returncode == 2 and "not a plot dmdl wrote" in proc.stderr
 
 
 @pytest.mark.parametrize("args, says", [
@@ -140,7 +164,7 @@ def test_ctrl_c_returns_the_verdict_so_far_labelled_partial(tmp_path):
     assert proc.returncode == 130, err
     v = json.loads(out)
     assert v["partial"] is True and v["requested"] == 200000
-    assert 0 <= v["samples"] < 200000 and v["samples"] % 200 == 0
+    assert 0 < v["samples"] < 200000 and v["samples"] % 200 == 0  # 15 s: chunks of 200 have finished
 
 
 def test_a_plot_of_the_basin_is_written(tmp_path):

@@ -50,7 +50,7 @@ def plot_basin(plan: Any, pert: Any, verdict: Any, path: Path, *, force: bool = 
     (the widest ``--perturb``), over the certified region of the hold the starts lie in and its
     linear region L (the set where the hold's input is unsaturated), sliced through the start."""
     from dmdl.automaton.ensemble import sample_setup
-    from dmdl.io.outputs import open_output
+    from dmdl.automaton.plot import save_figure
 
     if not pert.starts:
         raise VerifyPlotError("--plot draws the starts: give at least one --perturb NAME=W")
@@ -95,14 +95,14 @@ def plot_basin(plan: Any, pert: Any, verdict: Any, path: Path, *, force: bool = 
                  f"p in [{lo:.3f}, {hi:.3f}] (95 %)", fontsize=10)
     ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
     fig.tight_layout()
-    return _save(fig, plt, path, force, open_output)
+    return save_figure(fig, path, force=force)  # with dmdl's mark: the next --plot may replace it
 
 
 def plot_sweep(axes: list[tuple[str, list[float]]], cells: list[dict[str, Any]], path: Path, *,
                force: bool = False) -> Path:
     """The success probability of every cell: a heatmap on two axes (others fixed to their
     first value is not done: two axes at most are drawn), or a line with intervals on one."""
-    from dmdl.io.outputs import open_output
+    from dmdl.automaton.plot import save_figure
 
     plt = _pyplot()
     if len(axes) > 2:
@@ -134,14 +134,4 @@ def plot_sweep(axes: list[tuple[str, list[float]]], cells: list[dict[str, Any]],
                 ax.text(xi, yi, "rejected" if np.isnan(z) else f"{z:.2f}", ha="center", va="center", fontsize=8)
         fig.colorbar(im, ax=ax, label="success probability")
     fig.tight_layout()
-    return _save(fig, plt, path, force, open_output)
-
-
-def _save(fig: Any, plt: Any, path: Path, force: bool, open_output: Any) -> Path:
-    fh = open_output(path, "plot", force=force, binary=True)
-    try:
-        fig.savefig(fh, format=path.suffix.lstrip(".").lower() or "png")
-    finally:
-        fh.close()
-        plt.close(fig)
-    return path
+    return save_figure(fig, path, force=force)  # with dmdl's mark: the next --plot may replace it
