@@ -40,6 +40,7 @@ from dmdl.automaton.plan import AtomPlan, Plan
 from dmdl.automaton.vguards import BatchGuard, lower_batch
 from dmdl.control.base import BatchController, Controller
 from dmdl.plants.batch import batch_integrator
+from dmdl.plants.sim import quantize_angles
 from dmdl.plants.integrate import (
     STATUS_DIVERGED,
     STATUS_ERROR_NOT_FINITE,
@@ -71,10 +72,7 @@ class Sensor:
         """``X`` (``(n,)`` or ``(k, n)``) with the coordinates in ``angles`` (a mask) quantized."""
         if self.bits is None or not angles.any():
             return X
-        q = 2.0 * math.pi / (1 << self.bits)
-        X = np.array(X, dtype=float)
-        X[..., angles] = np.round(X[..., angles] / q) * q
-        return X
+        return quantize_angles(X, angles, self.bits)
 
 
 class _PerTrajectory(BatchController):

@@ -238,9 +238,10 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
     try:
         backend = open_backend(args.device, plan, baud=args.baud, offsets=args.offset,
                                **{"noise": args.noise, "seed": args.seed, **sim})
+        kind = backend.capabilities.kind
         log = open_log(args.log, list(plant.state_names), list(plant.input_names), force=args.force,
                        **({"max_bytes": args.log_limit} if args.log_limit else {}),
-                       run=run_record(plan, script=args.script, backend=backend.capabilities.kind))
+                       run=lambda: run_record(plan, script=args.script, backend=kind))
     except DmdlError as exc:
         print(f"dmdl run: error: {exc}", file=sys.stderr)
         if backend is not None:

@@ -36,6 +36,7 @@ import json
 import math
 import os
 import stat
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
@@ -125,12 +126,14 @@ class RunLog:
 
     ``max_bytes`` is the size limit (characters, which are bytes: the log is ASCII but for
     mode names); ``truncated_at`` is the run time at which it was reached, or None.  ``run``
-    is the run record (:func:`run_record`) a JSON-lines log begins with; without it the record
-    says only the dmdl version and the columns.  A CSV log carries no record (module doc).
+    is the run record (:func:`run_record`) a JSON-lines log begins with, or a function that
+    makes it (called only for a JSON-lines log: the record hashes the script); without it the
+    record says only the dmdl version and the columns.  A CSV log carries no record (module doc).
     """
 
     def __init__(self, path: str | os.PathLike, state_names: list[str], input_names: list[str],
-                 *, max_bytes: int = DEFAULT_MAX_BYTES, force: bool = False, run: dict[str, Any] | None = None):
+                 *, max_bytes: int = DEFAULT_MAX_BYTES, force: bool = False,
+                 run: dict[str, Any] | Callable[[], dict[str, Any]] | None = None):
         self.path = Path(path)
         if not max_bytes > 0:
             raise LogError(f"log {self.path}: the size limit must be positive, got {max_bytes!r}")
@@ -156,7 +159,8 @@ class RunLog:
             from dmdl import __version__
 
             rec: dict[str, Any] = {"type": "run", "dmdl": __version__, "format": LOG_FORMAT}
-            rec.update({k: v for k, v in (run or {}).items() if k not in ("type", "states", "inputs")})
+            made = run() if callable(run) else run
+            rec.update({k: v for k, v in (made or {}).items() if k not in ("type", "states", "inputs")})
             rec["states"], rec["inputs"] = self.state_names, self.u_cols
             line = json.dumps(rec, allow_nan=False) + "\n"
             self._write(lambda: self._out.write(line))
@@ -229,7 +233,7 @@ class RunLog:
 
 def open_log(path: str | os.PathLike | None, state_names: list[str], input_names: list[str],
              *, max_bytes: int = DEFAULT_MAX_BYTES, force: bool = False,
-             run: dict[str, Any] | None = None) -> RunLog | None:
+             run: dict[str, Any] | Callable[[], dict[str, Any]] | None = None) -> RunLog | None:
     """A :class:`RunLog` at ``path``, or None when ``path`` is None."""
     return None if path is None else RunLog(path, state_names, input_names, max_bytes=max_bytes, force=force,
                                             run=run)

@@ -17,9 +17,10 @@ the pure-Python path.  Both give the same states to rounding and the same faults
 from __future__ import annotations
 
 # Backend is the interface (dmdl.automaton.backend), re-exported where it used to live
-__all__ = ["Backend", "SimBackend"]
+__all__ = ["Backend", "SimBackend", "quantize_angles"]
 
 import os
+from collections import deque
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any, Literal
@@ -47,6 +48,17 @@ def _not_finite(t1: float) -> PlantFault:
 
 def _diverged(divergence: float, t1: float) -> PlantFault:
     return PlantFault(f"the simulated state diverged (|x| > {divergence:g}) at t = {t1:.4f} s")
+
+
+def quantize_angles(X: NDArray, angles: NDArray[np.bool_], bits: int) -> NDArray:
+    """``X`` (``(n,)`` or ``(k, n)``) with the coordinates in the mask ``angles`` read through a
+    resolver of ``2**bits`` steps per turn (rounded to the nearest step); a new array.  The one
+    rule of ``--quantize`` for a single run (:class:`SimBackend`) and a batch
+    (:class:`dmdl.automaton.batch.Sensor`)."""
+    q = 2.0 * np.pi / (1 << bits)
+    X = np.array(X, dtype=float)
+    X[..., angles] = np.round(X[..., angles] / q) * q
+    return X
 
 
 class SimBackend(Backend):
@@ -125,8 +137,9 @@ class SimBackend(Backend):
         self._seed = seed
         self._rng: np.random.Generator | None = None
         self.quantize_bits = quantize_bits
+        self._angles = plant.angle_mask
         self.delay_samples = int(delay_samples)
-        self._fifo: list[NDArray] = []
+        self._fifo: deque[NDArray] = deque()
         self.t = 0.0
         self.x = np.zeros(plant.n_states)
         self._u_last = np.zeros(plant.n_inputs)
@@ -178,16 +191,13 @@ class SimBackend(Backend):
     def _measure(self) -> NDArray:
         x = self.x + self.rng.normal(0.0, self.noise, self.x.shape) if self.noise > 0 else self.x.copy()
         if self.quantize_bits is not None:
-            # a resolver of 2**bits steps per turn on every angle (dmdl.automaton.batch.Sensor)
-            mask = self.plant.angle_mask
-            q = 2.0 * np.pi / (1 << self.quantize_bits)
-            x[mask] = np.round(x[mask] / q) * q
+            x = quantize_angles(x, self._angles, self.quantize_bits)
         return x
 
     def start(self, x0: NDArray) -> tuple[float, NDArray]:
         """Start the plant at ``x0`` at time 0; the first measured sample."""
         self.t, self.x = 0.0, np.array(x0, dtype=float)
-        self._fifo = [np.zeros(self.plant.n_inputs) for _ in range(self.delay_samples)]
+        self._fifo = deque(np.zeros(self.plant.n_inputs) for _ in range(self.delay_samples))
         self.stopped = False
         self.safe_stopped = False
         return self.t, self._measure()
@@ -226,7 +236,7 @@ class SimBackend(Backend):
         if self.delay_samples:
             # the input sent now acts `delay_samples` samples later
             self._fifo.append(np.array(u, dtype=float).reshape(self.plant.n_inputs))
-            u = self._fifo.pop(0)
+            u = self._fifo.popleft()
         sample = self._sample
         if sample is not None:
             # the compiled path: clip, integrate, check, all in one call

@@ -475,9 +475,10 @@ class LiveSession:
 
         # a JSON-lines log starts with its run's record, as `dmdl run --log` writes it
         script = self.filename if self.filename and not self.filename.startswith("<") else None
+        kind = self.backend.capabilities.kind
         new = None if path is None else open_log(
             path, list(self.plant.state_names), list(self.plant.input_names), force=force,
-            run=run_record(self.plan, script=script, backend=self.backend.capabilities.kind))
+            run=lambda: run_record(self.plan, script=script, backend=kind))
 
         def swap() -> RunLog | None:
             self.log = new
