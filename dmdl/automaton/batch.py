@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dmdl.automaton.executor import RunResult, never_caught_message, never_ended_message
+from dmdl.automaton.executor import never_caught_message, never_ended_message
 from dmdl.automaton.plan import AtomPlan, Plan
 from dmdl.automaton.vguards import BatchGuard, lower_batch
 from dmdl.control.base import BatchController, Controller
@@ -176,17 +176,6 @@ class BatchResult:
 
     def __len__(self) -> int:
         return len(self.status)
-
-    def run_result(self, i: int) -> RunResult:
-        """Trajectory ``i`` as a single run's :class:`RunResult`."""
-        plan = self.plan
-        return RunResult(
-            status=self.status[i], plant=plan.plant.name, duration_s=float(self.duration_s[i]),
-            atoms=self.atoms[i], transitions=self.transitions[i],
-            final_state={n: float(v) for n, v in zip(plan.plant.state_names, self.final_state[i])},
-            max_abs_u=float(self.max_abs_u[i]),
-            u_max=float(plan.u_max[0]) if plan.u_max.size == 1 else plan.u_max.tolist(),
-            fault=self.fault[i], samples=int(self.samples[i]), cut=self.cut[i])
 
 
 class _RowFault(Exception):

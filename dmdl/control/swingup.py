@@ -367,7 +367,6 @@ class _BatchSwingUp(BatchController):
         self.h_eff, self.prev_phi, self.pulse_sign = z + law.h, z + np.nan, z.copy()
         self.width, self.t_prev, self.dt = z + law.h, z + np.nan, z.copy()
         self.t_start, self.t_switch, self.e_before = z.copy(), z + np.nan, z.copy()
-        self.pulses = np.zeros(size, dtype=np.int64)
         self.energy = z.copy()  # the E of each copy's last phase decision, for its reason
 
     def _e(self, X: NDArray) -> NDArray:
@@ -386,7 +385,6 @@ class _BatchSwingUp(BatchController):
         self.h_eff[rows], self.prev_phi[rows], self.pulse_sign[rows] = h, np.nan, 0.0
         self.width[rows], self.t_prev[rows], self.dt[rows] = h, np.nan, 0.0
         self.t_start[rows], self.t_switch[rows], self.e_before[rows] = 0.0, np.nan, 0.0
-        self.pulses[rows] = 0
         e = self._e(X)
         self.phase[rows], self.energy[rows] = self._band(e), e
 
@@ -467,7 +465,6 @@ class _BatchSwingUp(BatchController):
                 self.t_start[idx] = t[go]
                 self.t_switch[idx] = np.nan
                 self.e_before[idx] = e[go]
-                self.pulses[idx] += 1
                 u = np.where(go, sgn * self.u_max, u)
         return u[:, None]
 

@@ -79,12 +79,12 @@ class Publisher(Observer):
 
     # -- the server thread -------------------------------------------------------------------
 
-    def drain(self, limit: int | None = None) -> tuple[list[Sample], list[dict[str, Any]]]:
-        """Take what the loop published since the last call (at most ``limit`` samples, the
-        oldest first), and every queued transition."""
+    def drain(self) -> tuple[list[Sample], list[dict[str, Any]]]:
+        """Take what the loop published since the last call (the samples oldest first), and
+        every queued transition."""
         out: list[Sample] = []
         q = self._samples
-        n = len(q) if limit is None else min(len(q), limit)
+        n = len(q)
         try:
             for _ in range(n):
                 out.append(q.popleft())

@@ -24,12 +24,11 @@ changes in the frame whose data span holds the transition: the frame's ``t0 <= t
 
 from __future__ import annotations
 
-__all__ = ["ViewServer", "ViewError", "STATIC_FILES", "port_in_use"]
+__all__ = ["ViewServer", "ViewError", "STATIC_FILES"]
 
 import errno
 import json
 import math
-import socket
 import threading
 import time
 from collections import deque
@@ -415,11 +414,6 @@ class ViewServer:
     def asset(self, name: str) -> bytes:
         return resources.files("dmdl.view").joinpath("static", name).read_bytes()
 
-    def hello(self) -> dict[str, Any]:
-        """What a page is sent when it connects: the run's description and the run so far."""
-        with self._lock:
-            return self._hello()
-
     def _hello(self) -> dict[str, Any]:
         recent = list(self._recent)
         trs = list(self._all_transitions)
@@ -467,10 +461,3 @@ class ViewServer:
             **self.publisher.counters(),
             "per_page": pages,
         }
-
-
-def port_in_use(port: int) -> bool:
-    """Whether something listens on 127.0.0.1:``port`` (for tests and messages)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.settimeout(0.5)
-        return s.connect_ex((HOST, port)) == 0
