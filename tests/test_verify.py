@@ -255,3 +255,9 @@ def test_roa_samples_draw_the_empirical_basin_and_every_certified_start_is_caugh
     proc = dmdl("roa", SWINGUP, "balance", "--samples", "200", "-o", str(out))
     assert proc.returncode == 0, proc.stderr
     assert out.stat().st_size > 10_000
+
+
+def test_an_endless_file_is_read_no_further_than_the_parsers_limit():
+    # /dev/zero: read as dmdl check reads it (one byte past 1 MiB), then rejected as too large
+    proc = dmdl("verify", "/dev/zero", "--samples", "3", timeout=60)
+    assert proc.returncode == 1 and "too-large" in proc.stderr, proc.stderr

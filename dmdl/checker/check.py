@@ -1494,17 +1494,23 @@ def check_file(path: str | Path, *, delay_samples: int = 0, simulate: bool = Tru
 
     ``delay_samples``: the backend's command delay in samples (the rig declares 1).
     ``simulate=False`` skips the nominal simulation pass (see :func:`check_script`)."""
+    return check_bytes(read_script_file(path), str(path), delay_samples=delay_samples, simulate=simulate)
+
+
+def read_script_file(path: str | Path) -> bytes:
+    """A script file's bytes, read no further than one byte past the parser's limit (a pipe or
+    /dev/zero ends there; the parser then says the script is too large); an unreadable file
+    raises :class:`ScriptFileError`."""
     from dmdl.parser.core import MAX_SCRIPT_BYTES
 
     name = str(path)
     try:
         with open(path, "rb") as f:
-            data = f.read(MAX_SCRIPT_BYTES + 1)  # no further: /dev/zero, an endless pipe
+            return f.read(MAX_SCRIPT_BYTES + 1)  # no further: /dev/zero, an endless pipe
     except IsADirectoryError:
         raise ScriptFileError(f"cannot read {name}: it is a directory") from None
     except OSError as exc:
         raise ScriptFileError(f"cannot read {name}: {exc.strerror or exc}") from None
-    return check_bytes(data, name, delay_samples=delay_samples, simulate=simulate)
 
 
 def check_bytes(data: bytes | str, filename: str, *, delay_samples: int = 0, simulate: bool = True) -> CheckResult:

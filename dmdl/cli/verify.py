@@ -160,11 +160,12 @@ def read_script(path: Path, delay: int = 0) -> tuple[str, Any] | int:
     from dmdl.automaton.ensemble import remember_plan
 
     from dmdl.checker import ScriptFileError, check_bytes
+    from dmdl.checker.check import read_script_file
 
     try:
-        data = path.read_bytes()
-    except OSError as exc:
-        print(f"dmdl: error: cannot read {path}: {exc.strerror or exc}", file=sys.stderr)
+        data = read_script_file(path)  # as dmdl check reads it: never past the parser's limit
+    except ScriptFileError as exc:
+        print(f"dmdl: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     try:
         source = data.decode("utf-8")
