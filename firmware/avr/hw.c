@@ -131,10 +131,11 @@ ISR(TIMER1_COMPB_vect)
     step_seg_t seg;
     stepper_tick(&prof, (uint16_t)(t0 + SEG_DELAY), &seg);
     cli();
+    if (halt_req)
+        return; /* halted meanwhile: this segment is void (the next tick resets the profile), and
+                   halt_now left both rates at rest: a SAMPLE must not report this one */
     rate_pub = rate_prev; /* the segment stepped from now on is the previous tick's */
     rate_prev = seg.rate;
-    if (halt_req)
-        return; /* halted meanwhile: this segment is void (the next tick resets the profile) */
     if (running) {
         int32_t p = steps;
         if (p > TRAVEL_STEPS || p < -TRAVEL_STEPS) {

@@ -79,6 +79,7 @@ typedef struct {
 } ModelSpec;
 #include "../../dmdl/plants/_models.h"
 #include "../core/frame.h"
+#include "../core/rig.h" /* the message types and FAULT codes */
 
 #define ROTARY_KEY "dmdl.plants.rotary:RotaryPendulum"
 
@@ -471,7 +472,7 @@ static int frame_decode(const framer_t *fr, uint8_t *d, int *n)
     if (fr->overflow || fr->len == 0)
         return 0;
     *n = cobs_decode(fr->buf, fr->len, d, FRAME_MAX);
-    if (*n < 5)
+    if (*n < FRAME_MIN)
         return 0;
     uint16_t crc = (uint16_t)(d[*n - 2] | (d[*n - 1] << 8));
     if (crc16(d, (size_t)*n - 2) != crc)
@@ -509,7 +510,7 @@ static void load_sample(int armed)
 /* A frame from the AVR, at its delimiter (before the delimiter goes to the pty). */
 static void device_frame(const framer_t *fr, int forwarded)
 {
-    uint8_t d[64];
+    uint8_t d[FRAME_MAX];
     int n = 0;
     int type = frame_decode(fr, d, &n);
     if (fr->len == 0)
@@ -529,7 +530,7 @@ static void device_frame(const framer_t *fr, int forwarded)
     const uint8_t *p = d + 3;
     int plen = n - 5;
     const char *fwd = forwarded ? "true" : "false";
-    if (type == 0x82 && plen >= 13) {
+    if (type == MSG_SAMPLE && plen >= 13) {
         n_sample++;
         int status = p[4];
         last_status = status;
@@ -549,7 +550,7 @@ static void device_frame(const framer_t *fr, int forwarded)
     }
     if (!ev_begin("tx"))
         goto count;
-    if (type == 0x81 && plen >= 12) {
+    if (type == MSG_INFO && plen >= 12) {
         fprintf(trace, ", \"type\": \"INFO\", \"seq\": %u, \"proto\": %u, \"channels\": %u, \"adc_bits\": %u, "
                 "\"flags\": %u, \"sample_rate_hz\": %u, \"watchdog_ms\": %u, \"u_max\": %.6g, \"name\": \"",
                 seq, p[0], p[1], p[2], p[3], (unsigned)(p[4] | (p[5] << 8)), (unsigned)(p[6] | (p[7] << 8)),
@@ -557,9 +558,9 @@ static void device_frame(const framer_t *fr, int forwarded)
         for (int i = 12; i < plen; i++)
             fputc(p[i] >= 0x20 && p[i] < 0x7f && p[i] != '"' && p[i] != '\\' ? p[i] : '?', trace);
         fputc('"', trace);
-    } else if (type == 0x83 && plen == 1) {
+    } else if (type == MSG_ACK && plen == 1) {
         fprintf(trace, ", \"type\": \"ACK\", \"seq\": %u, \"acked\": %u", seq, p[0]);
-    } else if (type == 0x84 && plen == 2) {
+    } else if (type == MSG_FAULT && plen == 2) {
         fprintf(trace, ", \"type\": \"FAULT\", \"seq\": %u, \"code\": %u, \"detail\": %u, \"steps\": %" PRId64
                 ", \"theta1\": %.6f, \"theta1_dot\": %.6f, \"theta2\": %.6f",
                 seq, p[0], p[1], steps, steps / steps_per_rad, X[1], X[2]);
@@ -571,34 +572,34 @@ static void device_frame(const framer_t *fr, int forwarded)
         hex_field(fr);
     ev_end();
 count:
-    if (type == 0x81 && plen >= 12) {
+    if (type == MSG_INFO && plen >= 12) {
         n_info++;
         rate_hz = (unsigned)(p[4] | (p[5] << 8));
-    } else if (type == 0x83) {
+    } else if (type == MSG_ACK) {
         n_ack++;
-        if (plen == 1 && (p[0] == 0x02 || p[0] == 0x03))
-            last_status = p[0] == 0x02 ? 1 : 0;
-    } else if (type == 0x84) {
+        if (plen == 1 && (p[0] == MSG_ARM || p[0] == MSG_DISARM))
+            last_status = p[0] == MSG_ARM ? 1 : 0;
+    } else if (type == MSG_FAULT) {
         n_fault++;
-        if (plen == 2 && p[0] == 1)
+        if (plen == 2 && p[0] == FAULT_WATCHDOG)
             n_fault_wd++;
-        if (plen == 2 && p[0] == 2)
+        if (plen == 2 && p[0] == FAULT_LIMIT)
             n_fault_limit++;
-        if (plen == 2 && (p[0] == 1 || p[0] == 2))
-            last_status = 0;
+        if (plen == 2 && p[0] != FAULT_FRAME_ERRORS)
+            last_status = 0; /* every FAULT but the frame-error report disarms (the e-stop too) */
     }
 }
 
 /* A frame from the host, at its delimiter (as its last byte enters the AVR's RX line). */
 static void host_frame(const framer_t *fr)
 {
-    uint8_t d[64];
+    uint8_t d[FRAME_MAX];
     int n = 0;
     if (fr->len == 0)
         return;
     int type = frame_decode(fr, d, &n);
-    const char *name = type == 0x01 ? "HELLO" : type == 0x02 ? "ARM" : type == 0x03 ? "DISARM"
-                     : type == 0x04 ? "COMMAND" : NULL;
+    const char *name = type == MSG_HELLO ? "HELLO" : type == MSG_ARM ? "ARM" : type == MSG_DISARM ? "DISARM"
+                     : type == MSG_COMMAND ? "COMMAND" : NULL;
     if (!type || !name) {
         n_host_bad++;
         if (ev_begin("rx_bad")) {
@@ -609,16 +610,16 @@ static void host_frame(const framer_t *fr)
     }
     unsigned seq = (unsigned)(d[1] | (d[2] << 8));
     switch (type) {
-    case 0x01: n_hello++; break;
-    case 0x02: n_arm++; break;
-    case 0x03: n_disarm++; break;
+    case MSG_HELLO: n_hello++; break;
+    case MSG_ARM: n_arm++; break;
+    case MSG_DISARM: n_disarm++; break;
     default: n_command++; break;
     }
-    if (type == 0x04 && !opt.trace_frames)
+    if (type == MSG_COMMAND && !opt.trace_frames)
         return;
     if (ev_begin("rx")) {
         fprintf(trace, ", \"type\": \"%s\", \"seq\": %u", name, seq);
-        if (type == 0x04 && n == 9)
+        if (type == MSG_COMMAND && n == 9)
             fprintf(trace, ", \"u\": %.7g", f32_at(d + 3));
         if (opt.trace_frames)
             hex_field(fr);
