@@ -261,3 +261,19 @@ def test_an_endless_file_is_read_no_further_than_the_parsers_limit():
     # /dev/zero: read as dmdl check reads it (one byte past 1 MiB), then rejected as too large
     proc = dmdl("verify", "/dev/zero", "--samples", "3", timeout=60)
     assert proc.returncode == 1 and "too-large" in proc.stderr, proc.stderr
+
+
+def test_the_verdict_keeps_every_samples_outcome_for_the_pictures():
+    # the JSON's failures stop at 1000; the basin plot colours every sample from `ran`, in the
+    # order of the samples run (a partial verdict's chunks need not be 0..n-1)
+    from dmdl.automaton.ensemble import Perturbations, SampleOutcome, fold
+
+    samples = [k for k in range(3000) if k % 7 != 3]  # a gap, as a partial run leaves
+    outs = [SampleOutcome(k, "completed" if k % 2 else "faulted", None if k % 2 else "left-region", "hold",
+                          1.0, None) for k in reversed(samples)]
+    v = fold("s.chor", outs, requested=3000, seed=1, wall_s=1.0, pert=Perturbations(()), partial=True,
+             fallbacks={}, integrator="native", workers=1, engine="local")
+    assert len(v.failures) == 1000 < v.samples - v.successes
+    assert [k for k, _ in v.ran] == samples
+    assert all(ok == bool(k % 2) for k, ok in v.ran)
+    assert "ran" not in v.to_dict() and json.dumps(v.to_dict())

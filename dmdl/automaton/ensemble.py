@@ -29,7 +29,7 @@ import re
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -297,9 +297,13 @@ class Verdict:
     integrator: str = ""
     workers: int = 1
     engine: str = "local"
+    #: every sample run and whether it completed, by sample (``failures`` keeps only the first
+    #: 1000); for the pictures, not the JSON
+    ran: tuple[tuple[int, bool], ...] = field(default=(), repr=False, compare=False)
 
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
+        d = asdict(replace(self, ran=()))  # not 10^5 pairs through asdict's deep copy
+        d.pop("ran")
         d["interval"] = list(self.interval)
         return d
 
@@ -331,7 +335,8 @@ def fold(script: str, outcomes: Iterable[SampleOutcome], *, requested: int, seed
                    failures=fails[:max_failures], handoff=handoff, seed=seed, wall_s=wall_s,
                    trajectories_per_s=n / wall_s if wall_s > 0 else float("inf"), perturbations=pert.describe(),
                    partial=partial, requested=requested, fallbacks=fallbacks, integrator=integrator,
-                   workers=workers, engine=engine)
+                   workers=workers, engine=engine,
+                   ran=tuple((o.sample, o.status == "completed") for o in outs))
 
 
 def balanced_chunk(samples: int, workers: int) -> int:

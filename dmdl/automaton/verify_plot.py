@@ -58,10 +58,11 @@ def plot_basin(plan: Any, pert: Any, verdict: Any, path: Path, *, force: bool = 
     order = sorted(pert.starts, key=lambda s: -s[2])[:2]
     names = [s[0] for s in order]
     idx = [s[1] for s in order]
-    n = verdict.samples
-    failed = {f["sample"] for f in verdict.failures}
-    starts = np.array([sample_setup(plan, pert, verdict.seed, k)[0] for k in range(n)])
-    ok = np.array([k not in failed for k in range(n)])
+    # every sample run (a partial verdict's need not be 0..n-1), not the failures kept for the JSON
+    ks = [k for k, _ in verdict.ran]
+    n = len(ks)
+    starts = np.array([sample_setup(plan, pert, verdict.seed, k)[0] for k in ks]).reshape(n, -1)
+    ok = np.array([good for _, good in verdict.ran], dtype=bool)
     fig, ax = plt.subplots(figsize=(6.4, 5.2), dpi=110)
     xs = starts[:, idx[0]]
     ys = starts[:, idx[1]] if len(idx) > 1 else np.arange(n)
