@@ -436,7 +436,7 @@ Integrator_sample_batch(Integrator *self, PyObject *const *args, Py_ssize_t narg
         const dop853_rhs_lanes fl = self->lanes && self->model >= 0 && self->model < N_MODELS ? MODEL_LANES[self->model]
                                                                                                : NULL;
         Py_ssize_t i0 = 0;
-        if (fl != NULL && t1 > t0 && n <= DOP853_LANES_MAX_N && m <= DOP853_LANES_MAX_M && k > 0) {
+        if (fl != NULL && k > 0) { /* EINVAL (an empty interval, a model too large): the row loop */
             int r = dop853_sample_rows(s, fl, t0, t1, (size_t)k, Y, U, P, (size_t)self->n_params, O, H, ST, FT);
             if (r == DOP853_OK)
                 i0 = k;

@@ -170,7 +170,7 @@ def generate_catalogue() -> str:
         consts = " ".join(tr.constants)
         parts.append(c_function(ident, tr, f"{key} ({plant.source}); k = ({', '.join(tr.constants)})"))
         rows.append(f'    {{"{key}", {ident}, {tr.n}, {tr.m}, {len(tr.constants)}, "{consts}"}},')
-        lanes.append(_lanes_function(ident, tr.n, tr.m))
+        lanes.append(f"DMDL_LANES({ident}, {tr.n}, {tr.m})")
         lane_rows.append(f"    {ident}_lanes,")
     parts += [
         "#define N_MODELS " + str(len(rows)),
@@ -206,11 +206,6 @@ def generate_catalogue() -> str:
         "",
     ]
     return "\n".join(parts)
-
-
-def _lanes_function(ident: str, n: int, m: int) -> str:
-    """The line of ``_models.h`` that defines ``ident``'s field for DOP853_LANES rows at once."""
-    return f"DMDL_LANES({ident}, {n}, {m})"
 
 
 def main(argv: list[str] | None = None) -> int:

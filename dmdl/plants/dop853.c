@@ -384,6 +384,20 @@ dop853_advance(dop853 *s, double t0, double t1, const double *y0, const double *
     return DOP853_OK;
 }
 
+/* dop853_sample()'s check of the state at t1 (its n values x[i * stride]): DOP853_OK,
+ * DOP853_NONFINITE_STATE (the first test) or DOP853_DIVERGED (max |x_i| > divergence). */
+static int
+check_state(const dop853 *s, const double *x, size_t stride)
+{
+    double big = 0.0;
+    for (int i = 0; i < s->n; i++) {
+        const double v = x[(size_t)i * stride];
+        if (!isfinite(v)) return DOP853_NONFINITE_STATE;
+        if (fabs(v) > big) big = fabs(v);
+    }
+    return big > s->divergence ? DOP853_DIVERGED : DOP853_OK;
+}
+
 int
 dop853_sample(dop853 *s, double t0, double t1, const double *y0, const double *u, double *out)
 {
@@ -398,12 +412,8 @@ dop853_sample_keep(dop853 *s, double t0, double t1, const double *y0, const doub
     int st = dop853_advance(s, t0, t1, y0, s->u_work, keep, s->res);
     if (st != DOP853_OK) return st;
     const double *x = s->res;
-    double big = 0.0;
-    for (int i = 0; i < n; i++) {
-        if (!isfinite(x[i])) return DOP853_NONFINITE_STATE;
-        if (fabs(x[i]) > big) big = fabs(x[i]);
-    }
-    if (big > s->divergence) return DOP853_DIVERGED;
+    st = check_state(s, x, 1);
+    if (st != DOP853_OK) return st;
     memcpy(out, x, (size_t)n * sizeof(double));
     memcpy(s->u_last, s->u_work, (size_t)m * sizeof(double));
     return DOP853_OK;
@@ -591,17 +601,7 @@ dop853_sample_rows(dop853 *s, dop853_rhs_lanes fl, double t0, double t1, size_t 
                 continue;
             }
             H[row] = habs[l];
-            int status = DOP853_OK;
-            double big = 0.0;
-            for (int i = 0; i < n; i++) {
-                const double v = y[i * LN + l];
-                if (!isfinite(v)) {
-                    status = DOP853_NONFINITE_STATE;
-                    break;
-                }
-                if (fabs(v) > big) big = fabs(v);
-            }
-            if (status == DOP853_OK && big > s->divergence) status = DOP853_DIVERGED;
+            const int status = check_state(s, y + l, LN);
             if (status == DOP853_OK) {
                 for (int i = 0; i < n; i++) OUT[row * (size_t)n + i] = y[i * LN + l];
                 for (int j = 0; j < m; j++) s->u_last[j] = uw[j * LN + l];
