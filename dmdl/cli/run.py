@@ -186,16 +186,15 @@ def _run(args: argparse.Namespace, json_out: Any) -> int:
         if isinstance(checked, int):
             return checked
         plot_file = checked
-    animate_file = None
+    animate_file: Path | None = None
     if args.animate is not None:
         # as --plot: the format, the tool it needs (ffmpeg for .mp4) and the place, before the run
-        from dmdl.automaton.animate import animation_path
+        from dmdl.cli.verify import checked_animation
 
-        try:
-            animate_file = animation_path(args.animate, force=args.force)
-        except DmdlError as exc:
-            print(f"dmdl run: error: --animate: {exc}", file=sys.stderr)
-            return EXIT_USAGE
+        checked_anim = checked_animation(args, "run")
+        if isinstance(checked_anim, int):
+            return checked_anim
+        animate_file = checked_anim
     try:
         # a rig's command delay (one sample) is part of what the holds are verified on
         delay = max(device_capabilities(args.device).input_delay_samples, max(0, args.delay))

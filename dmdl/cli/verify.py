@@ -9,7 +9,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from dmdl.cli import EXIT_INTERRUPTED, EXIT_INVALID, EXIT_OK, EXIT_USAGE
 from dmdl.errors import DmdlError, plural
@@ -105,10 +105,24 @@ def checked_plot(args: argparse.Namespace, command: str) -> Path | None | int:
         return None
     from dmdl.automaton.plot import plot_path
 
+    return _checked(plot_path, args.plot, "--plot", command, args.force)
+
+
+def checked_animation(args: argparse.Namespace, command: str) -> Path | None | int:
+    """:func:`checked_plot` for ``--animate``: its format, the tool it needs (ffmpeg for .mp4)
+    and its place."""
+    if args.animate is None:
+        return None
+    from dmdl.automaton.animate import animation_path
+
+    return _checked(animation_path, args.animate, "--animate", command, args.force)
+
+
+def _checked(check: Any, path: Path, flag: str, command: str, force: bool) -> Path | int:
     try:
-        return plot_path(args.plot, force=args.force)
+        return cast(Path, check(path, force=force))
     except DmdlError as exc:
-        print(f"dmdl {command}: error: --plot: {exc}", file=sys.stderr)
+        print(f"dmdl {command}: error: {flag}: {exc}", file=sys.stderr)
         return EXIT_USAGE
 
 
