@@ -38,6 +38,7 @@ from dmdl.automaton.history import History, mode_segments
 from dmdl.automaton.plan import Plan
 from dmdl.control.certify import CertifiedRegion
 from dmdl.errors import DmdlError
+from dmdl.io.log import input_columns
 from dmdl.io.outputs import MARK, OutputError, check_output, open_output
 
 
@@ -177,8 +178,7 @@ def units(plant: Any) -> dict[str, str]:
         else:
             out[name] = ""
     u = plant.unit_of_input()
-    cols = ["u"] if plant.n_inputs == 1 else [f"u{k + 1}" for k in range(plant.n_inputs)]
-    for c, name in zip(cols, plant.input_names):
+    for c, name in zip(input_columns(plant.n_inputs), plant.input_names):
         out[c] = out[name] = u if u else "normalised"
     return out
 
@@ -372,7 +372,6 @@ def draw_time_axes(axes: list[Any], tr: Trace, colour: dict[str, Any]) -> None:
                 continue
         axes[k].plot(tt, y, color="C0", lw=1.2)
         axes[k].set_ylabel(_label(name, unit[name]), fontsize=8)
-    cols = list(unit)[n:]
     for k in range(plant.n_inputs):
         ax = axes[n + k]
         ax.step(tr.t, tr.u[:, k], where="post", color="C3", lw=1.0)
@@ -380,7 +379,7 @@ def draw_time_axes(axes: list[Any], tr: Trace, colour: dict[str, Any]) -> None:
             ax.axhline(tr.u_max[k], color="C3", ls=":", lw=0.8)
             ax.axhline(-tr.u_max[k], color="C3", ls=":", lw=0.8)
         name = plant.input_names[k]
-        ax.set_ylabel(_label(name, unit.get(name, unit.get(cols[0], "") if cols else "")), fontsize=8)
+        ax.set_ylabel(_label(name, unit[name]), fontsize=8)  # units() names every input
     axes[-1].set_xlabel("t (s)")
 
 

@@ -56,17 +56,17 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from dmdl.automaton.plot import plot_path, plot_roa
-    from dmdl.checker import ScriptFileError, check_file
+    from dmdl.checker import check_file
     from dmdl.errors import DmdlError
 
+    if args.samples < 0:  # before the checker's work
+        print(f"dmdl roa: error: --samples must be >= 0, got {args.samples}", file=sys.stderr)
+        return EXIT_USAGE
     out = args.output if args.output is not None else Path(f"{args.atom}-roa.png")
     try:
         out = plot_path(out, force=args.force)  # before the checker's work
         result = check_file(args.script, simulate=False)
-    except ScriptFileError as exc:
-        print(f"dmdl roa: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except DmdlError as exc:
+    except DmdlError as exc:  # an unreadable script (ScriptFileError) among them
         print(f"dmdl roa: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     if not result.ok or result.plan is None:
@@ -75,9 +75,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"{args.script}: rejected by the checker; no region to draw", file=sys.stderr)
             return EXIT_INVALID
         print(f"dmdl roa: error: {args.script} has no `run` line: its holds are not designed", file=sys.stderr)
-        return EXIT_USAGE
-    if args.samples < 0:
-        print(f"dmdl roa: error: --samples must be >= 0, got {args.samples}", file=sys.stderr)
         return EXIT_USAGE
     try:
         written = plot_roa(result.plan, args.atom, out, slice_=args.slice_, force=args.force,

@@ -29,7 +29,7 @@ faults and stops the plant safely, and the log keeps every row written before.
 
 from __future__ import annotations
 
-__all__ = ["RunLog", "open_log", "run_record", "LogError", "DEFAULT_MAX_BYTES", "LOG_FORMAT"]
+__all__ = ["RunLog", "open_log", "run_record", "input_columns", "LogError", "DEFAULT_MAX_BYTES", "LOG_FORMAT"]
 
 import csv
 import json
@@ -53,6 +53,11 @@ DEFAULT_MAX_BYTES = 1 << 30
 
 LOG_FORMAT = 1
 """The version of the JSON-lines run record (its ``"format"`` field)."""
+
+
+def input_columns(n_inputs: int) -> list[str]:
+    """The log's input columns: ``u`` for one input, ``u1, u2, ...`` for several."""
+    return ["u"] if n_inputs == 1 else [f"u{i + 1}" for i in range(n_inputs)]
 
 
 def run_record(plan: Any, *, script: str | os.PathLike | None = None, backend: str = "simulated") -> dict[str, Any]:
@@ -143,7 +148,7 @@ class RunLog:
         if suffix not in (".csv", ".jsonl"):
             raise LogError(f"log {self.path}: expected a .csv or .jsonl file name, got {suffix or 'no suffix'!r}")
         self.kind = suffix[1:]
-        self.u_cols = ["u"] if len(input_names) == 1 else [f"u{i + 1}" for i in range(len(input_names))]
+        self.u_cols = input_columns(len(input_names))
         self.state_names = list(state_names)
         # no overwriting a file that is not a dmdl log, no writing through a symlink (outputs.py)
         # (a JSON-lines log dmdl wrote begins with its run record: it is a previous log too)

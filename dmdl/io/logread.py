@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from dmdl.errors import DmdlError
+from dmdl.io.log import input_columns
 
 _FIXED = ("t", "j", "mode", "atom")
 _TYPES = ("run", "sample", "transition", "truncated")
@@ -306,13 +307,9 @@ def plant_candidates(state_names: tuple[str, ...] | list[str], input_names: tupl
         except DmdlError:
             continue
         if tuple(cls.state_names) == tuple(state_names):
-            if input_names is None or _input_cols(cls.input_names) == tuple(input_names):
+            if input_names is None or tuple(input_columns(len(cls.input_names))) == tuple(input_names):
                 out.append(name)
     return out
-
-
-def _input_cols(names: tuple[str, ...]) -> tuple[str, ...]:
-    return ("u",) if len(names) == 1 else tuple(f"u{i + 1}" for i in range(len(names)))
 
 
 def _misfit(plant: Any, log: LogData) -> float:
