@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -71,3 +73,32 @@ def built_wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert build.returncode == 0, build.stderr
     (wheel,) = wheels.glob("dmdl-*.whl")
     return wheel
+
+
+def run_quiet(script: Path, log: Path, *extra: str) -> int:
+    """``dmdl run SCRIPT --log LOG ...`` in this process, its output swallowed; the exit code."""
+    import contextlib
+    import io
+
+    from dmdl.cli import main
+
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        return main(["run", str(script), "--log", str(log), *extra])
+
+
+def col(rows: list[dict[str, str]], name: str) -> np.ndarray:
+    """A CSV log's column as floats."""
+    return np.array([float(r[name]) for r in rows])
+
+
+def wrap(a: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-pi, pi)."""
+    return (np.asarray(a, dtype=float) + math.pi) % (2 * math.pi) - math.pi
+
+
+def link_disturbed(summary: dict, period: float) -> bool:
+    """Did the host's loop miss its timing on a rig (the machine was busy)?  A SAMPLE gap over
+    1.5 periods, or a SAMPLE-to-COMMAND latency over half a period (the summary's link stats)."""
+    lk = summary.get("link") or {}
+    lat = (lk.get("latency_ms") or {}).get("max")
+    return bool(lk.get("sample_gaps")) or (lat is not None and lat > 0.5 * period * 1e3)

@@ -10,8 +10,6 @@ another plant.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import os
 import shutil
@@ -24,17 +22,10 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from conftest import ROOT, SCRIPTS, dmdl  # noqa: E402
+from conftest import ROOT, SCRIPTS, dmdl, run_quiet  # noqa: E402
 from dmdl.automaton import animate as A  # noqa: E402
 from dmdl.automaton.plot import log_context, trace_of_log  # noqa: E402
 from dmdl.io.logread import read_log  # noqa: E402
-
-
-def _run(script: Path, log: Path, *extra: str) -> int:
-    from dmdl.cli import main
-
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        return main(["run", str(script), "--log", str(log), *extra])
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +35,7 @@ def short_logs(tmp_path_factory) -> dict[str, Path]:
     for name, until in (("swingup", "1.5"), ("torus", "1"), ("turns", "1.2"), ("cart_swingup", "1"),
                         ("circling", "1"), ("double_dd", "1")):
         out[name] = d / f"{name}.jsonl"
-        _run(SCRIPTS / f"{name}.chor", out[name], "--until", until)
+        run_quiet(SCRIPTS / f"{name}.chor", out[name], "--until", until)
     return out
 
 
@@ -130,7 +121,7 @@ def test_without_ffmpeg_an_mp4_is_refused_before_anything_runs(tmp_path):
 @pytest.mark.parametrize("name, message", [("a.avi", "expected a .gif or .mp4"), ("none/a.gif", "does not exist"),
                                            ("mine.gif", "refusing to overwrite"), ("link.gif", "symbolic link"),
                                            ("adir", "directory")])
-def test_run_animate_refuses_a_bad_output_before_the_run(tmp_path, name, message):
+def test_run_animate_refuses_a_bad_output_before_therun_quiet(tmp_path, name, message):
     (tmp_path / "mine.gif").write_bytes(b"GIF89a my own drawing")
     (tmp_path / "link.gif").symlink_to(tmp_path / "mine.gif")
     (tmp_path / "adir").mkdir()

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT, SCRIPTS, finish_run, read_csv, start_run_on
+from conftest import ROOT, SCRIPTS, col, finish_run, link_disturbed, read_csv, start_run_on, wrap
 
 FIRMWARE = ROOT / "firmware"
 BUILD = FIRMWARE / "build"
@@ -305,21 +305,11 @@ def finish(proc: subprocess.Popen, timeout: float = 90.0) -> tuple[str, str]:
     return finish_run(proc, timeout)
 
 
-def wrap(a: np.ndarray) -> np.ndarray:
-    return (np.asarray(a, dtype=float) + math.pi) % (2 * math.pi) - math.pi
-
-
-def col(rows: list[dict[str, str]], name: str) -> np.ndarray:
-    return np.array([float(r[name]) for r in rows])
-
-
 def disturbed(summary: dict, rig: SimRig) -> bool:
     """Did the shared machine upset the real-time loop?  The host missed its timing (a SAMPLE gap
     over 1.5 periods, a latency over half a period) or simrig fell behind the wall clock by more
     than a period."""
-    lk = summary.get("link") or {}
-    lat = (lk.get("latency_ms") or {}).get("max")
-    return bool(lk.get("sample_gaps")) or (lat is not None and lat > 0.5 * PERIOD * 1e3) or rig.max_lag_ms() > PERIOD * 1e3
+    return link_disturbed(summary, PERIOD) or rig.max_lag_ms() > PERIOD * 1e3
 
 
 def wait_for_rows(log: Path, pred: Callable[[list[dict[str, str]]], bool], proc: subprocess.Popen,

@@ -9,8 +9,6 @@ dmdl logs at all.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
 from pathlib import Path
@@ -18,17 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import SCRIPTS, read_csv
+from conftest import SCRIPTS, read_csv, run_quiet
 from dmdl.io.logread import LogFormatError, infer_plant, plant_candidates, read_log
 
 ALL = sorted(p for p in SCRIPTS.glob("*.chor"))
-
-
-def _run(script: Path, log: Path, *extra: str) -> int:
-    from dmdl.cli import main
-
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        return main(["run", str(script), "--log", str(log), *extra])
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +28,8 @@ def logs(tmp_path_factory) -> dict[str, tuple[Path, Path, int]]:
     out = {}
     for s in ALL:
         csv_log, jl = d / f"{s.stem}.csv", d / f"{s.stem}.jsonl"
-        code = _run(s, csv_log)
-        assert _run(s, jl) == code
+        code = run_quiet(s, csv_log)
+        assert run_quiet(s, jl) == code
         out[s.stem] = (csv_log, jl, code)
     return out
 
@@ -119,7 +110,7 @@ def test_a_log_cut_mid_line_drops_the_partial_row_and_says_so(logs, tmp_path):
 
 def test_a_jsonl_log_at_its_size_limit_is_truncated(tmp_path):
     log = tmp_path / "small.jsonl"
-    assert _run(SCRIPTS / "turns.chor", log, "--log-limit", "20k") == 0
+    assert run_quiet(SCRIPTS / "turns.chor", log, "--log-limit", "20k") == 0
     data = read_log(log)
     assert data.truncated and 0 < data.n and log.stat().st_size <= 20 * 1024
 
@@ -183,8 +174,8 @@ def test_non_finite_values_read_as_nan(tmp_path):
 def test_a_jsonl_log_is_replaced_by_the_next_run_and_a_foreign_one_is_not(tmp_path):
     jl = tmp_path / "r.jsonl"
     for _ in range(2):
-        assert _run(SCRIPTS / "torus.chor", jl) == 0
+        assert run_quiet(SCRIPTS / "torus.chor", jl) == 0
     mine = tmp_path / "mine.jsonl"
     mine.write_text('{"type": "run", "note": "not dmdl"}\n')
-    assert _run(SCRIPTS / "torus.chor", mine) == 2
+    assert run_quiet(SCRIPTS / "torus.chor", mine) == 2
     assert mine.read_text() == '{"type": "run", "note": "not dmdl"}\n'

@@ -10,8 +10,6 @@ for a certified set, the ellipse computed from its matrix and level.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import math
 from pathlib import Path
 
@@ -20,19 +18,12 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from conftest import SCRIPTS, dmdl  # noqa: E402
+from conftest import SCRIPTS, dmdl, run_quiet  # noqa: E402
 from dmdl.automaton import plot as P  # noqa: E402
 from dmdl.io.logread import read_log  # noqa: E402
 from dmdl.io.outputs import is_previous_output  # noqa: E402
 
 ALL = sorted(SCRIPTS.glob("*.chor"))
-
-
-def _run(script: Path, log: Path, *extra: str) -> int:
-    from dmdl.cli import main
-
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        return main(["run", str(script), "--log", str(log), *extra])
 
 
 @pytest.fixture(scope="module")
@@ -41,9 +32,9 @@ def logs(tmp_path_factory) -> dict[str, Path]:
     out = {}
     for s in ALL:
         out[s.stem] = d / f"{s.stem}.jsonl"
-        _run(s, out[s.stem])
+        run_quiet(s, out[s.stem])
     out["swingup.csv"] = d / "swingup.csv"
-    _run(SCRIPTS / "swingup.chor", out["swingup.csv"])
+    run_quiet(SCRIPTS / "swingup.chor", out["swingup.csv"])
     return out
 
 

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT, SCRIPTS, finish_run, read_csv, start_run_on
+from conftest import ROOT, SCRIPTS, col, finish_run, link_disturbed, read_csv, start_run_on, wrap
 from dmdl.io.emulator import RigEmulator
 
 SCRIPT = SCRIPTS / "rig_swingup.chor"
@@ -128,14 +128,6 @@ def strict_json(text: str) -> dict:
     return json.loads(text, parse_constant=refuse)
 
 
-def col(rows: list[dict[str, str]], name: str) -> np.ndarray:
-    return np.array([float(r[name]) for r in rows])
-
-
-def wrap(a: np.ndarray) -> np.ndarray:
-    return (np.asarray(a, dtype=float) + math.pi) % (2 * math.pi) - math.pi
-
-
 def check_no_traceback(err: str) -> None:
     assert "Traceback" not in err, err
 
@@ -169,11 +161,7 @@ def check_log_complete(rows: list[dict[str, str]], summary: dict, emu: RigEmulat
 
 
 def disturbed(summary: dict) -> bool:
-    """Did the host's loop miss its timing (the machine was busy)?  A SAMPLE gap over 1.5
-    periods, or a SAMPLE-to-COMMAND latency over half a period."""
-    lk = summary.get("link") or {}
-    lat = (lk.get("latency_ms") or {}).get("max")
-    return bool(lk.get("sample_gaps")) or (lat is not None and lat > 0.5 * PERIOD * 1e3)
+    return link_disturbed(summary, PERIOD)
 
 
 def test_swingup_on_the_thesis_link_as_in_simulation(rig, tmp_path):
