@@ -213,3 +213,25 @@ def test_a_batch_region_guard_is_the_scalar_guard_margin(name):
             assert (want >= 0).any() and (want < 0).any()  # inside and outside both tested
             tried += 1
     assert tried >= 2
+
+
+@pytest.mark.parametrize("status", ["diverged", "too-stiff"])
+def test_a_plant_fault_in_a_batch_says_what_the_single_run_says(status):
+    # the batch engine's plant-fault records use the single run's text (sim.sample_fault)
+    plan = check_file(SCRIPTS / "swingup.chor").plan
+    x0 = np.array([plan.x0, plan.x0])
+    kw: dict[str, Any] = {"divergence": 3.0} if status == "diverged" else {}
+    batch = BatchExecutor(plan, 2, x0=x0, **kw)
+    if status == "too-stiff":
+        batch.integrator.max_steps = batch.integrator._c.max_steps = 0  # every sample over budget
+    res = batch.run()
+    backend = SimBackend(plan.plant, plan.rate_hz, u_max=plan.u_max)
+    if status == "diverged":
+        backend.divergence = 3.0
+    else:
+        backend.integrator.max_steps = 0  # type: ignore[union-attr]
+    ref = Executor(copy.copy(plan), backend).run()
+    assert ref.fault is not None and ref.fault["kind"] == "plant"
+    for f in res.fault:
+        assert f is not None and f["kind"] == "plant"
+        assert f["message"] == ref.fault["message"], (f["message"], ref.fault["message"])

@@ -40,14 +40,7 @@ from dmdl.automaton.plan import AtomPlan, Plan
 from dmdl.automaton.vguards import BatchGuard, lower_batch
 from dmdl.control.base import BatchController, Controller
 from dmdl.plants.batch import batch_integrator
-from dmdl.plants.sim import quantize_angles
-from dmdl.plants.integrate import (
-    STATUS_DIVERGED,
-    STATUS_ERROR_NOT_FINITE,
-    STATUS_STATE_NOT_FINITE,
-    STATUS_STEP_BUDGET,
-    STATUS_STEP_UNDERFLOW,
-)
+from dmdl.plants.sim import quantize_angles, sample_fault
 
 #: how many samples of sensor noise are drawn at once for each trajectory (one generator call)
 _NOISE_BLOCK = 64
@@ -510,7 +503,7 @@ class BatchExecutor:
         Xn, status = self.integrator.sample(t, t1, _at(self.x_true, rows), applied, rows)
         for k in np.flatnonzero(status).tolist():
             r = int(rows[k])
-            self._record(r, "plant", self._plant_message(int(status[k]), r, t, t1), t, X[r], None)
+            self._record(r, "plant", self._plant_message(int(status[k]), r, t, t1, applied[k]), t, X[r], None)
         ok = status == 0
         if rows.size == self.N and ok.all():
             self.x_true = Xn  # every row moved on: no scatter (Xn is a fresh array)
@@ -524,22 +517,13 @@ class BatchExecutor:
             alive = self.alive
             self.X[alive] = Xm[alive]
 
-    def _plant_message(self, status: int, r: int, t0: float, t1: float) -> str:
+    def _plant_message(self, status: int, r: int, t0: float, t1: float, u: NDArray) -> str:
+        """A single run's text for the plant fault of row ``r`` (:func:`dmdl.plants.sim.sample_fault`;
+        a too-stiff message names the script's plant, not a ``--param`` draw of it)."""
         assert self.integrator.fault_t is not None
-        ft = float(self.integrator.fault_t[r])
-        if status == STATUS_STATE_NOT_FINITE:
-            return f"the simulated state is not finite at t = {t1:.4f} s"
-        if status == STATUS_DIVERGED:
-            return f"the simulated state diverged (|x| > {self.divergence:g}) at t = {t1:.4f} s"
-        if status == STATUS_ERROR_NOT_FINITE:
-            return f"the integration error is not finite at t = {ft:.4f} s (the state has blown up)"
-        if status == STATUS_STEP_UNDERFLOW:
-            return f"the integration step underflowed at t = {ft:.4f} s"
-        if status == STATUS_STEP_BUDGET:
-            name = self.plant.name or type(self.plant).__name__
-            return (f"the simulated plant {name} is too stiff to simulate: more than "
-                    f"{self.integrator.max_steps} integration steps in the sample starting at t = {t0:.4f} s")
-        return f"integration status {status}"
+        return str(sample_fault(status, plant=self.plant, x=self.x_true[r], u=np.asarray(u, dtype=float),
+                                t0=t0, t1=t1, dt=self.plan.dt, fault_t=float(self.integrator.fault_t[r]),
+                                divergence=self.divergence, max_steps=self.integrator.max_steps))
 
     def _end_reasons(self, a: int, g: NDArray, t: float) -> tuple[NDArray, NDArray, dict[int, tuple[str, bool]]]:
         """Which rows of group ``g`` (atom ``a``) end at this sample, a code per row (0 runs on,

@@ -17,7 +17,7 @@ the pure-Python path.  Both give the same states to rounding and the same faults
 from __future__ import annotations
 
 # Backend is the interface (dmdl.automaton.backend), re-exported where it used to live
-__all__ = ["Backend", "SimBackend", "quantize_angles"]
+__all__ = ["Backend", "SimBackend", "quantize_angles", "sample_fault", "too_stiff"]
 
 import os
 from collections import deque
@@ -34,10 +34,15 @@ from dmdl.plants.base import Plant
 from dmdl.plants.integrate import (
     MAX_STEPS_PER_SAMPLE,
     STATUS_DIVERGED,
+    STATUS_ERROR_NOT_FINITE,
     STATUS_STATE_NOT_FINITE,
+    STATUS_STEP_BUDGET,
+    STATUS_STEP_UNDERFLOW,
     NativeIntegrator,
     SampleIntegrator,
     StepBudgetExceeded,
+    _error_not_finite,
+    _step_underflow,
     native_available,
 )
 
@@ -48,6 +53,43 @@ def _not_finite(t1: float) -> PlantFault:
 
 def _diverged(divergence: float, t1: float) -> PlantFault:
     return PlantFault(f"the simulated state diverged (|x| > {divergence:g}) at t = {t1:.4f} s")
+
+
+def too_stiff(plant: Plant, x: NDArray, u: NDArray, t0: float, dt: float, max_steps: int) -> PlantFault:
+    """The step-budget fault of the sample that starts at ``t0`` in state ``x`` under ``u``, with
+    the stiffness that caused it: the fastest mode of the linearisation at ``x``."""
+    name = plant.name or type(plant).__name__
+    try:
+        A, _ = plant.linearize(x, u)
+        fastest = float(np.max(np.abs(np.linalg.eigvals(A))))
+    except Exception:  # noqa: BLE001 - the message is the fault; a failed estimate must not mask it
+        fastest = float("nan")
+    params = ", ".join(f"{k} = {v:g}" for k, v in getattr(plant, "params", {}).items())
+    stiff = (f"its fastest mode at that state is |lambda| = {fastest:.3g} 1/s against a sample period of "
+             f"{dt * 1e3:g} ms" if np.isfinite(fastest) else "its modes could not be evaluated")
+    return PlantFault(
+        f"the simulated plant {name}{f'({params})' if params else ''} is too stiff to simulate: more than "
+        f"{max_steps} integration steps in the sample starting at t = {t0:.4f} s ({stiff}); "
+        "check the plant's parameters (a very large damping or stiffness?)"
+    )
+
+
+def sample_fault(status: int, *, plant: Plant, x: NDArray, u: NDArray, t0: float, t1: float, dt: float,
+                 fault_t: float, divergence: float, max_steps: int) -> PlantFault:
+    """The :class:`PlantFault` of a compiled sample's nonzero ``status`` (the sample from ``t0``
+    to ``t1`` in state ``x`` under ``u``; ``fault_t`` the integrator's fault time), as a single
+    run raises it; the batch engine's records use the same text."""
+    if status == STATUS_STATE_NOT_FINITE:
+        return _not_finite(t1)
+    if status == STATUS_DIVERGED:
+        return _diverged(divergence, t1)
+    if status == STATUS_ERROR_NOT_FINITE:
+        return _error_not_finite(fault_t)
+    if status == STATUS_STEP_UNDERFLOW:
+        return _step_underflow(fault_t)
+    if status == STATUS_STEP_BUDGET:
+        return too_stiff(plant, x, u, t0, dt, max_steps)
+    return PlantFault(f"integration status {status}")
 
 
 def quantize_angles(X: NDArray, angles: NDArray[np.bool_], bits: int) -> NDArray:
@@ -270,22 +312,7 @@ class SimBackend(Backend):
         return self.t, self._measure()
 
     def _too_stiff(self, e: StepBudgetExceeded, u: NDArray) -> PlantFault:
-        """The step-budget fault, with the stiffness that caused it: the fastest mode of the
-        linearisation at the state where the sample began."""
-        name = self.plant.name or type(self.plant).__name__
-        try:
-            A, _ = self.plant.linearize(self.x, u)
-            fastest = float(np.max(np.abs(np.linalg.eigvals(A))))
-        except Exception:  # noqa: BLE001 - the message is the fault; a failed estimate must not mask it
-            fastest = float("nan")
-        params = ", ".join(f"{k} = {v:g}" for k, v in getattr(self.plant, "params", {}).items())
-        stiff = (f"its fastest mode at that state is |lambda| = {fastest:.3g} 1/s against a sample period of "
-                 f"{self.dt * 1e3:g} ms" if np.isfinite(fastest) else "its modes could not be evaluated")
-        return PlantFault(
-            f"the simulated plant {name}{f'({params})' if params else ''} is too stiff to simulate: more than "
-            f"{e.max_steps} integration steps in the sample starting at t = {self.t:.4f} s ({stiff}); "
-            "check the plant's parameters (a very large damping or stiffness?)"
-        )
+        return too_stiff(self.plant, self.x, u, self.t, self.dt, e.max_steps)
 
     def _fault(self, status: int, t1: float) -> PlantFault:
         if status == STATUS_STATE_NOT_FINITE:
