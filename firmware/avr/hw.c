@@ -252,11 +252,6 @@ uint32_t hw_millis(void)
     return m;
 }
 
-uint8_t hw_sample_due(void)
-{
-    return sample_due;
-}
-
 uint8_t hw_take_sample(hw_sample_t *s)
 {
     uint8_t due;
@@ -272,11 +267,6 @@ uint8_t hw_take_sample(hw_sample_t *s)
         }
     }
     return due;
-}
-
-uint8_t hw_events_pending(void)
-{
-    return events;
 }
 
 uint8_t hw_take_events(void)

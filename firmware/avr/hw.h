@@ -30,9 +30,7 @@ void hw_init(void);
 uint32_t hw_millis(void);
 /* 1 and the snapshot when a sample is due (the latest one: missed ticks are skipped). */
 uint8_t hw_take_sample(hw_sample_t *s);
-uint8_t hw_sample_due(void);
 uint8_t hw_take_events(void);
-uint8_t hw_events_pending(void);
 /* The inputs' levels now: HW_EV_LIMIT / HW_EV_ESTOP bits when asserted (low). */
 uint8_t hw_switches(void);
 /* The motor: follow acceleration a (Q24 microsteps per tick^2); brake to rest; halt now. */

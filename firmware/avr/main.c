@@ -35,8 +35,8 @@ static void send_cb(void *ctx, const uint8_t *wire, uint8_t n)
 
 /* rad/s^2 to Q24 microsteps per tick^2, and Q24 microsteps per tick to rad/s: constants, so
    that each conversion is one float multiplication (stepper_accel_q computes the same) */
-#define ACCEL_Q_PER_RAD_S2 (STEPS_PER_RAD / ((float)PROFILE_HZ * (float)PROFILE_HZ) * 16777216.0f)
-#define RAD_S_PER_RATE_Q ((float)PROFILE_HZ / 16777216.0f / STEPS_PER_RAD)
+#define ACCEL_Q_PER_RAD_S2 (STEPS_PER_RAD / ((float)PROFILE_HZ * (float)PROFILE_HZ) * (float)STEPPER_ONE)
+#define RAD_S_PER_RATE_Q ((float)PROFILE_HZ / (float)STEPPER_ONE / STEPS_PER_RAD)
 
 static void motor_cb(void *ctx, uint8_t action, float u)
 {

@@ -13,7 +13,6 @@
 
 static uint8_t rx_buf[RX_SIZE];
 static volatile uint8_t rx_head, rx_tail; /* head: the ISR's; tail: the main loop's */
-static volatile uint16_t rx_lost;
 static uint8_t tx_buf[TX_SIZE];
 static volatile uint8_t tx_head, tx_tail; /* head: the main loop's; tail: the ISR's */
 
@@ -29,11 +28,8 @@ ISR(USART0_RX_vect)
 {
     uint8_t b = UDR0;
     uint8_t h = rx_head, next = (uint8_t)((h + 1u) & (RX_SIZE - 1u));
-    if (next == rx_tail) { /* full: the byte is lost, the frame it was in fails its CRC */
-        if (rx_lost != 0xFFFF)
-            rx_lost++;
+    if (next == rx_tail) /* full: the byte is lost, the frame it was in fails its CRC */
         return;
-    }
     rx_buf[h] = b;
     rx_head = next;
     /* the main loop needs a frame's bytes only once its delimiter is in (it also wakes every
@@ -69,16 +65,6 @@ uint8_t uart_write(const uint8_t *p, uint8_t n)
     return 1;
 }
 
-uint8_t uart_read(uint8_t *b)
-{
-    uint8_t t = rx_tail;
-    if (t == rx_head)
-        return 0;
-    *b = rx_buf[t];
-    rx_tail = (uint8_t)((t + 1u) & (RX_SIZE - 1u));
-    return 1;
-}
-
 uint8_t uart_read_some(uint8_t *p, uint8_t max)
 {
     uint8_t t = rx_tail, h = rx_head, n = 0;
@@ -90,17 +76,3 @@ uint8_t uart_read_some(uint8_t *p, uint8_t max)
     return n;
 }
 
-uint8_t uart_rx_waiting(void)
-{
-    return rx_tail != rx_head;
-}
-
-uint16_t uart_rx_overruns(void)
-{
-    uint16_t n;
-    uint8_t s = SREG;
-    cli();
-    n = rx_lost;
-    SREG = s;
-    return n;
-}

@@ -7,12 +7,7 @@
 void uart_init(void);
 /* Queue n bytes for sending, all or nothing: 0 when the ring lacks room (nothing queued). */
 uint8_t uart_write(const uint8_t *p, uint8_t n);
-/* Take one received byte: 1 and *b, or 0 when none is waiting. */
-uint8_t uart_read(uint8_t *b);
-uint8_t uart_rx_waiting(void);
 /* Take up to max received bytes into p; returns how many. */
 uint8_t uart_read_some(uint8_t *p, uint8_t max);
-/* Bytes lost because the receive ring was full (saturating). */
-uint16_t uart_rx_overruns(void);
 
 #endif

@@ -25,11 +25,6 @@ int32_t stepper_accel_q(float steps_per_s2, int32_t profile_hz)
     return (int32_t)(q < 0 ? q - 0.5f : q + 0.5f);
 }
 
-float stepper_rate_hz(int32_t v, int32_t profile_hz)
-{
-    return (float)v * ((float)profile_hz / (float)STEPPER_ONE);
-}
-
 void stepper_tick(stepper_t *s, uint16_t start, step_seg_t *seg)
 {
     int32_t v = s->v, a;

@@ -52,8 +52,6 @@ void stepper_init(stepper_t *s, int32_t max_step_hz, int32_t profile_hz, uint16_
 
 /* Accelerations in microsteps/s^2 to Q24 microsteps/tick^2 (float; not for interrupts). */
 int32_t stepper_accel_q(float steps_per_s2, int32_t profile_hz);
-/* The step rate in microsteps/s from v (float; not for interrupts). */
-float stepper_rate_hz(int32_t v, int32_t profile_hz);
 
 /* One tick: integrate, and describe the tick's steps in seg (times from `start`). */
 void stepper_tick(stepper_t *s, uint16_t start, step_seg_t *seg);
