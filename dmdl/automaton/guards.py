@@ -13,6 +13,7 @@ locate in continuous time.
 from __future__ import annotations
 
 __all__ = [
+    "CROSSING_HYSTERESIS",
     "GuardContext",
     "GuardError",
     "Guard",
@@ -50,6 +51,9 @@ if TYPE_CHECKING:
     from dmdl.parser import ast
     from dmdl.plants.base import Plant
 
+
+#: how far (in the guard value) a crossing guard must be from zero before it re-arms
+CROSSING_HYSTERESIS = 1e-3
 
 class GuardError(DmdlError, ArithmeticError):
     """A guard whose value is undefined at a sample (a trigger such as ``theta1 ^ 0.5`` with
@@ -366,7 +370,7 @@ def lower(spec: GuardSpec, plant: Plant | None = None) -> Guard:
         return Level(_compare_fn(spec), spec.text)
     if isinstance(spec, CrossingSpec):
         return Crossing(_crossing_fn(spec.index, spec.value, spec.angle), spec.text, direction=spec.direction,
-                        jump=math.pi if spec.angle else math.inf, hysteresis=1e-3)
+                        jump=math.pi if spec.angle else math.inf, hysteresis=CROSSING_HYSTERESIS)
     if isinstance(spec, InRegionSpec):
         return Level(_region_fn(spec.region), spec.text)
     if isinstance(spec, NearSpec):

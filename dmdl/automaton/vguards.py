@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dmdl.automaton.guards import (
+    CROSSING_HYSTERESIS,
     AfterSpec,
     AllSpec,
     AnySpec,
@@ -110,7 +111,7 @@ class _Crossing(BatchGuard):
         self.i, self.v0, self.angle = spec.index, spec.value, spec.angle
         self.direction = spec.direction
         self.jump = math.pi if spec.angle else math.inf
-        self.hysteresis = 1e-3  # as guards.lower gives the scalar guard
+        self.hysteresis = CROSSING_HYSTERESIS  # as guards.lower gives the scalar guard
         self.description = spec.text
         self.prev = np.full(size, math.nan)
         self.armed = np.ones(size, bool)

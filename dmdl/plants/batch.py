@@ -36,6 +36,10 @@ from dmdl.plants.integrate import (
     STATUS_STATE_NOT_FINITE,
     STATUS_STEP_BUDGET,
     STATUS_STEP_UNDERFLOW,
+    _ERR_EXP,
+    _MAX_FACTOR,
+    _MIN_FACTOR,
+    _SAFETY,
     native_model,
 )
 from dmdl.plants.model import NUMPY_MATH
@@ -47,8 +51,6 @@ except ImportError:  # pragma: no cover - depends on the build
 
 _A, _B, _E3, _E5 = DOP853.A, DOP853.B, DOP853.E3, DOP853.E5
 _S = DOP853.N_STAGES
-_ERR_EXP = -1.0 / (DOP853.ERROR_ESTIMATOR_ORDER + 1)
-_SAFETY, _MIN_FACTOR, _MAX_FACTOR = 0.9, 0.2, 10.0
 
 
 def row_constants(plants: Sequence[Plant]) -> NDArray:
