@@ -191,3 +191,16 @@ def test_link_lengths_come_from_the_models_parameters():
     # a uniform rod: I = m l^2 / 3 and ml = m l / 2, so l = 1.5 I / ml
     assert L1 == p.params["L1"] and l2 == pytest.approx(1.5 * p.params["I2"] / p.params["m2l2"])
     assert A.link_lengths(plants.load("pendulum")) == [1.0]
+
+
+def test_an_animation_of_another_dmdl_version_is_still_dmdls_own(tmp_path):
+    # outputs.is_previous_output knows the animations' comment, "dmdl <version> animation",
+    # whatever the version that wrote it; a GIF or MP4 without it is not dmdl's
+    from dmdl.io.outputs import is_previous_output
+
+    gif, mp4, other = tmp_path / "a.gif", tmp_path / "a.mp4", tmp_path / "b.gif"
+    gif.write_bytes(b"GIF89a" + b"\x00" * 100 + b"dmdl 0.0.1 animation" + b"\x00" * 100)
+    mp4.write_bytes(b"\x00\x00\x00\x20ftypisom" + b"\x00" * 200_000 + b"comment\x00dmdl 9.9 animation")
+    other.write_bytes(b"GIF89a" + b"\x00" * 100 + b"made by dmdl, by hand")
+    assert is_previous_output(gif, "plot") and is_previous_output(mp4, "plot")
+    assert not is_previous_output(other, "plot")

@@ -68,28 +68,6 @@ class AnimationInfo:
     bytes: int
 
 
-def _is_own(path: Path) -> bool:
-    """An existing animation dmdl wrote (its mark in the first or last 64 KiB)."""
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
-    except OSError:
-        return False
-    try:
-        size = os.fstat(fd).st_size
-        head = os.read(fd, 1 << 16)
-        tail = b""
-        if size > 1 << 16:
-            os.lseek(fd, max(size - (1 << 16), 0), os.SEEK_SET)
-            tail = os.read(fd, 1 << 16)
-    except OSError:
-        return False
-    finally:
-        os.close(fd)
-    if not (head.startswith(b"GIF89a") or head[4:8] == b"ftyp"):
-        return False
-    return _MARK in head or _MARK in tail
-
-
 def animation_path(path: str | Path, *, force: bool = False) -> Path:
     """Check before any work that an animation can be written to ``path``: a known format
     (:data:`FORMATS`), matplotlib, ffmpeg on PATH for ``.mp4``, a writable place, and no file
@@ -111,7 +89,7 @@ def animation_path(path: str | Path, *, force: bool = False) -> Path:
     if not out.parent.is_dir():
         raise PlotPathError(f"cannot write the animation to {out}: the directory {out.parent} does not exist")
     try:
-        check_output(out, "plot", force=force or _is_own(out), what="picture or animation")
+        check_output(out, "plot", force=force, what="picture or animation")
     except OutputError as exc:
         raise PlotPathError(str(exc)) from None
     return out

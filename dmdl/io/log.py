@@ -35,7 +35,6 @@ import csv
 import json
 import math
 import os
-import stat
 from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
@@ -89,28 +88,6 @@ def run_record(plan: Any, *, script: str | os.PathLike | None = None, backend: s
     return rec
 
 
-def _is_own_jsonl(path: Path) -> bool:
-    """An existing regular file whose first line is a dmdl run record (outputs.py knows the
-    other first records of a JSON-lines log, not this one)."""
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
-    except OSError:
-        return False
-    try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            return False
-        head = os.read(fd, 1 << 16)
-    except OSError:
-        return False
-    finally:
-        os.close(fd)
-    try:
-        rec = json.loads(head.split(b"\n", 1)[0])
-    except ValueError:
-        return False
-    return isinstance(rec, dict) and rec.get("type") == "run" and "dmdl" in rec
-
-
 class _Counting:
     """A text stream that counts the characters written (the csv module writes through it)."""
 
@@ -151,9 +128,7 @@ class RunLog:
         self.u_cols = input_columns(len(input_names))
         self.state_names = list(state_names)
         # no overwriting a file that is not a dmdl log, no writing through a symlink (outputs.py)
-        # (a JSON-lines log dmdl wrote begins with its run record: it is a previous log too)
-        own = self.kind == "jsonl" and not force and _is_own_jsonl(self.path)
-        self._fh: IO[str] = open_output(self.path, "log", force=force or own)
+        self._fh: IO[str] = open_output(self.path, "log", force=force)
         self._out = _Counting(self._fh)
         self.rows = 0
         self._t_last = 0.0

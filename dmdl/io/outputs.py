@@ -3,8 +3,10 @@
 Two rules keep a typo from destroying a file (docs/safety.md):
 
 * **No overwriting what dmdl did not write.**  An existing file is replaced only when it is a
-  previous output of the same kind: a log whose first line is a dmdl log header, a picture
-  that carries dmdl's mark in its metadata, a DOT file that starts with dmdl's comment.
+  previous output of the same kind: a log whose first line is a dmdl log header (a CSV
+  header, or a JSON-lines run record or sample), a picture that carries dmdl's mark in its
+  metadata (PNG, SVG, PDF; a GIF or MP4 animation's comment), a DOT file that starts with
+  dmdl's comment.
   Anything else needs ``force`` (``--force`` on the command line).
 * **No following symlinks.**  The last component of the path must not be a symlink (it could
   point anywhere, out of the directory the user named); the file is opened with
@@ -18,6 +20,7 @@ __all__ = ["OutputError", "MARK", "check_output", "open_output", "is_previous_ou
 
 import json
 import os
+import re
 import stat
 from pathlib import Path
 from typing import IO, Literal
@@ -32,6 +35,8 @@ the first comment of a DOT file."""
 
 _LOG_HEADER = "t,j,mode,atom,"
 _JSONL_TYPES = ("sample", "transition", "truncated")
+# the comment dmdl's GIF and MP4 animations carry: "dmdl <version> animation" (any version)
+_ANIMATION_MARK = re.compile(re.escape(MARK.encode()) + rb" [0-9A-Za-z.+_-]+ animation")
 DOT_HEADER = "// written by dmdl check --dot\n"
 """The first line of a DOT file dmdl writes (what lets the next run overwrite it)."""
 
@@ -46,6 +51,12 @@ def _head(path: Path, size: int = 4096) -> bytes:
         return os.read(fd, size)
     finally:
         os.close(fd)
+
+
+def _tail(path: Path, size: int = 1 << 16) -> bytes:
+    with open(path, "rb") as f:
+        f.seek(max(0, os.fstat(f.fileno()).st_size - size))
+        return f.read()
 
 
 def is_previous_output(path: str | os.PathLike, kind: Kind) -> bool:
@@ -63,7 +74,10 @@ def is_previous_output(path: str | os.PathLike, kind: Kind) -> bool:
             rec = json.loads(first)
         except ValueError:
             return False
-        return isinstance(rec, dict) and rec.get("type") in _JSONL_TYPES and "t" in rec
+        if not isinstance(rec, dict):
+            return False
+        # a JSON-lines log begins with its run record (older ones with a sample)
+        return (rec.get("type") == "run" and "dmdl" in rec) or (rec.get("type") in _JSONL_TYPES and "t" in rec)
     if kind == "dot":
         return head.startswith(DOT_HEADER.encode())
     # a picture: matplotlib writes metadata={"Software"/"Creator": "dmdl ..."} in the format's
@@ -74,14 +88,16 @@ def is_previous_output(path: str | os.PathLike, kind: Kind) -> bool:
         return f"tEXtSoftware\x00{MARK} ".encode() in head
     if head.lstrip().startswith((b"<?xml", b"<svg")):
         return f"<dc:title>{MARK} ".encode() in head
-    if not head.startswith(b"%PDF-"):
+    animation = head.startswith(b"GIF89a") or head[4:8] == b"ftyp"  # an MP4's first box
+    if not (animation or head.startswith(b"%PDF-")):
         return False
     try:
-        with open(p, "rb") as f:
-            f.seek(max(0, os.fstat(f.fileno()).st_size - (1 << 16)))
-            return f"/Creator ({MARK} ".encode() in f.read()
+        tail = _tail(p)
     except OSError:
         return False
+    if animation:  # the comment of a GIF's first frame, or the MP4's metadata (often at its end)
+        return _ANIMATION_MARK.search(head) is not None or _ANIMATION_MARK.search(tail) is not None
+    return f"/Creator ({MARK} ".encode() in tail
 
 
 def check_output(path: str | os.PathLike, kind: Kind, *, force: bool = False, what: str = "") -> Path:
