@@ -1,6 +1,7 @@
 """The integrator core (dmdl/plants/dop853.c) on its own: plain C, built and run without Python.
 
-``dop853.c`` and ``dop853.h`` are copied alone into a temporary directory and compiled with the
+``dop853.c`` and ``dop853.h`` (with ``dmdl_math.h``, the catalogue's sine, which the driver's
+pendulum calls) are copied alone into a temporary directory and compiled with the
 system's C compiler (``$CC``, else ``cc``) together with the driver ``tests/c/dop853_driver.c``
 into an executable: no Python header is on the include path and no libpython on the link line,
 so the build succeeding is the proof that the core uses no Python API.  The driver's results are
@@ -48,7 +49,7 @@ def driver(tmp_path_factory) -> Path:
     if cc is None:
         pytest.skip("no C compiler (cc, or $CC) found")
     where = tmp_path_factory.mktemp("dop853")
-    for name in ("dop853.c", "dop853.h"):
+    for name in ("dop853.c", "dop853.h", "dmdl_math.h"):
         shutil.copy(CORE / name, where / name)
     exe = where / "dop853_driver"
     # no inherited include paths: only the copied core and the C library's own headers

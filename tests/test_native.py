@@ -38,6 +38,8 @@ from dmdl.plants.integrate import (
 )
 from dmdl.plants.kinematic import DoubleIntegrator
 from dmdl.plants.sim import SimBackend
+from conftest import ROOT
+from trig_reference import SCALAR_MATH_DMDL
 
 _native = pytest.importorskip("dmdl.plants._native", reason="the C extension is not built")
 
@@ -106,12 +108,17 @@ def test_c_vector_field_equals_the_python_one(name):
         X = random_states(p, rng, 300)
         U = rng.uniform(-2.0, 2.0, (300, p.n_inputs)) * p.u_max
         fast, batched = p.rhs(), p.f(X, U)
+        eqs = type(p).equations
         for x, u, fb in zip(X, U, batched):
             c = c_rhs(p, x, u)
-            ref = fast(x, u)  # the integrator's hot path (_f1)
             # the C is the scalar path traced operation for operation, built without fused
-            # multiply-adds, on the same libm: the same bits
+            # multiply-adds, with dmdl's own sine and cosine (dmdl_math.h): the same bits as the
+            # equations evaluated in Python floats with that sine and cosine
+            ref = np.array(eqs(x.tolist(), u.tolist(), p._k, SCALAR_MATH_DMDL), dtype=float)
             assert c.tobytes() == ref.tobytes(), (x, u, c, ref)
+            # and within rounding of the integrator's Python hot path (_f1, math's sin and cos)
+            scale = 1e-13 * (1.0 + np.max(np.abs(fb)))
+            np.testing.assert_allclose(c, fast(x, u), rtol=1e-13, atol=scale)
             np.testing.assert_allclose(c, fb, rtol=1e-12, atol=1e-12 * (1.0 + np.max(np.abs(fb))))
 
 
@@ -621,11 +628,15 @@ def test_sample_batch_is_sample_row_by_row_with_its_own_step_size_and_constants(
         it._c.sample_batch(0.0, 0.1, Y, U, np.empty_like(Y), h, np.zeros(3, dtype=np.int64), np.zeros(3), P[:2])
 
 
-@pytest.mark.parametrize("name", ["pendulum", "torus", "rotary_pendulum", "rotary_double_pendulum", "cart_double_pendulum"])
-def test_sample_batch_in_lanes_is_the_row_loop_bit_for_bit(name):
-    # sample_batch integrates a catalogue model's rows DOP853_LANES at a time (dop853_sample_rows):
-    # the row loop (lanes = 0) is the reference, to the bit, on rows that need different step
-    # counts, start without a step size, carry their own constants and fault (budget, diverged)
+LANE_MODELS = ["pendulum", "torus", "rotary_pendulum", "rotary_double_pendulum", "cart_double_pendulum"]
+
+
+def lanes_trace(module, name: str, lanes: int) -> tuple:
+    """Eight samples of 37 rows of catalogue plant ``name`` through ``module``'s (a build of
+    dmdl.plants._native) sample_batch, 8 rows at a time (``lanes=1``) or row by row (0): rows
+    that need different step counts, start without a step size, carry their own constants and
+    fault (budget, diverged).  Returns every sample's outputs, statuses, fault times and step
+    sizes, and the evaluations counted, the last fault time and the last input kept."""
     from dmdl.plants.integrate import native_model
 
     plant = load(name)
@@ -640,24 +651,82 @@ def test_sample_batch_in_lanes_is_the_row_loop_bit_for_bit(name):
     Y0[3] *= 50  # a row that needs many steps
     Y0[11] *= 1e4  # a row beyond the divergence bound
     U0 = rng.normal(0, 5, (N, m))
-    outcomes = {}
-    for lanes in (0, 1):
-        it = NativeIntegrator.for_plant(plant, u_max=[20.0] * m, divergence=1e3, max_steps=40)
-        it._c.lanes = lanes
-        h = np.full(N, np.nan)
-        h[::4] = 0.005  # some rows carry a step size in
-        Y, trace = Y0.copy(), []
-        for step in range(8):
-            out, st, ft = np.full((N, n), -7.0), np.zeros(N, dtype=np.int64), np.zeros(N)
-            it._c.sample_batch(step / 50, (step + 1) / 50, Y, U0, out, h, st, ft, P if step % 2 else None)
-            trace.append((out.copy(), st.copy(), ft.copy(), h.copy()))
-            Y = np.where((st == 0)[:, None], out, Y0)
-        outcomes[lanes] = (trace, it._c.n_evals, it._c.fault_t, list(it._c.last_u))
-    rows, lanes = outcomes[0], outcomes[1]
-    for a, b in zip(rows[0], lanes[0]):
-        for x, y in zip(a, b):
+    it = module.Integrator(spec.model_id, tuple(spec.params), n, m, 1e-9, 1e-11, math.inf, [20.0] * m, 1e3, 40, 0)
+    it.lanes = lanes
+    h = np.full(N, np.nan)
+    h[::4] = 0.005  # some rows carry a step size in
+    Y, trace = Y0.copy(), []
+    for step in range(8):
+        out, st, ft = np.full((N, n), -7.0), np.zeros(N, dtype=np.int64), np.zeros(N)
+        it.sample_batch(step / 50, (step + 1) / 50, Y, U0, out, h, st, ft, P if step % 2 else None)
+        trace.append((out.copy(), st.copy(), ft.copy(), h.copy()))
+        Y = np.where((st == 0)[:, None], out, Y0)
+    return trace, it.n_evals, it.fault_t, list(it.last_u)
+
+
+def assert_same_trace(a: tuple, b: tuple) -> None:
+    for sa, sb in zip(a[0], b[0]):
+        for x, y in zip(sa, sb):
             assert np.array_equal(x, y, equal_nan=True)
-    assert rows[1] == lanes[1] and rows[3] == lanes[3]  # evaluations counted, the last input kept
-    assert np.array_equal(rows[2], lanes[2], equal_nan=True)  # the integrator's last fault time
+    assert a[1] == b[1] and a[3] == b[3]  # evaluations counted, the last input kept
+    assert np.array_equal(a[2], b[2], equal_nan=True)  # the integrator's last fault time
+
+
+@pytest.mark.parametrize("name", LANE_MODELS)
+def test_sample_batch_in_lanes_is_the_row_loop_bit_for_bit(name):
+    # sample_batch integrates a catalogue model's rows DOP853_LANES at a time (dop853_sample_rows):
+    # the row loop (lanes = 0) is the reference, to the bit
+    rows, lanes = lanes_trace(_native, name, 0), lanes_trace(_native, name, 1)
+    assert_same_trace(rows, lanes)
     statuses = np.concatenate([t[1] for t in rows[0]])
     assert (statuses == STATUS_OK).any() and (statuses != STATUS_OK).any()  # both kinds of rows ran
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+@pytest.mark.slow
+def test_the_bits_do_not_depend_on_the_vector_instructions(tmp_path):
+    # The 8-row code is compiled for AVX-512, AVX2 and plain x86-64 and chosen at load time
+    # (DOP853_CLONES).  Each variant is built here on its own (-DDOP853_NO_CLONES and one -m
+    # flag, setup.py's other flags) and must give the installed module's row-by-row bits.
+    import importlib.util
+    import platform
+    import shutil
+    import subprocess
+    import sysconfig
+
+    if platform.machine() not in ("x86_64", "AMD64") or shutil.which("gcc") is None:
+        pytest.skip("the clones are built for x86-64 with gcc")
+    flags = _cpu_flags()
+    variants = {"x86-64": []}
+    if "avx2" in flags:
+        variants["avx2"] = ["-mavx2"]
+    if "avx512f" in flags:
+        variants["avx512f"] = ["-mavx512f"]
+    src = ROOT / "dmdl" / "plants"
+    inc = sysconfig.get_paths()["include"]
+    suffix = sysconfig.get_config_var("EXT_SUFFIX")
+    reference = {name: lanes_trace(_native, name, 0) for name in LANE_MODELS}
+    for label, extra in variants.items():
+        lib = tmp_path / label / f"_native{suffix}"
+        lib.parent.mkdir()
+        build = subprocess.run(
+            ["gcc", "-O3", "-ffp-contract=off", "-DDOP853_NO_CLONES", *extra, "-shared", "-fPIC", "-I", inc,
+             str(src / "_native.c"), str(src / "dop853.c"), "-lm", "-o", str(lib)],
+            capture_output=True, text=True, timeout=300)
+        assert build.returncode == 0, build.stderr
+        spec = importlib.util.spec_from_file_location("dmdl.plants._native", lib)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        for name in LANE_MODELS:
+            for lanes in (0, 1):
+                assert_same_trace(reference[name], lanes_trace(module, name, lanes))

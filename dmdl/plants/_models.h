@@ -5,16 +5,18 @@
 #ifndef DMDL_MODELS_H
 #define DMDL_MODELS_H
 
+#include "dmdl_math.h" /* dmdl_sin, dmdl_cos: the same bits scalar and vectorised */
+
 /* dmdl.plants.pendulum:DampedPendulum ((2.5)); k = (damping) */
-static void
+DMDL_INLINE static void
 f_dampedpendulum(const double *k, const double *x, const double *u, double *dx)
 {
     dx[0] = x[1];
-    dx[1] = (((-k[0]) * x[1]) - sin(x[0])) + u[0];
+    dx[1] = (((-k[0]) * x[1]) - dmdl_sin(x[0])) + u[0];
 }
 
 /* dmdl.plants.kinematic:DoubleIntegrator ((2.2)); k = () */
-static void
+DMDL_INLINE static void
 f_doubleintegrator(const double *k, const double *x, const double *u, double *dx)
 {
     (void)k;
@@ -23,7 +25,7 @@ f_doubleintegrator(const double *k, const double *x, const double *u, double *dx
 }
 
 /* dmdl.plants.kinematic:Torus (Section 2.2); k = () */
-static void
+DMDL_INLINE static void
 f_torus(const double *k, const double *x, const double *u, double *dx)
 {
     (void)k;
@@ -32,30 +34,30 @@ f_torus(const double *k, const double *x, const double *u, double *dx)
 }
 
 /* dmdl.plants.kinematic:AnalogCounter (Section 2.1); k = () */
-static void
+DMDL_INLINE static void
 f_analogcounter(const double *k, const double *x, const double *u, double *dx)
 {
     (void)k;
-    dx[0] = (-sin((6.283185307179586 * x[0]))) + u[0];
+    dx[0] = (-dmdl_sin((6.283185307179586 * x[0]))) + u[0];
 }
 
 /* dmdl.plants.cart:CartPendulum ((3.19)/(4.1)); k = () */
-static void
+DMDL_INLINE static void
 f_cartpendulum(const double *k, const double *x, const double *u, double *dx)
 {
     (void)k;
     dx[0] = x[1];
     dx[1] = u[0];
     dx[2] = x[3];
-    dx[3] = sin(x[2]) + (u[0] * cos(x[2]));
+    dx[3] = dmdl_sin(x[2]) + (u[0] * dmdl_cos(x[2]));
 }
 
 /* dmdl.plants.rotary:RotaryPendulum ((3.16), corrected); k = (w0sq, b) */
-static void
+DMDL_INLINE static void
 f_rotarypendulum(const double *k, const double *x, const double *u, double *dx)
 {
-    const double t0 = sin(x[2]);
-    const double t1 = cos(x[2]);
+    const double t0 = dmdl_sin(x[2]);
+    const double t1 = dmdl_cos(x[2]);
     dx[0] = x[1];
     dx[1] = u[0];
     dx[2] = x[3];
@@ -63,18 +65,18 @@ f_rotarypendulum(const double *k, const double *x, const double *u, double *dx)
 }
 
 /* dmdl.plants.rotary_double:RotaryDoublePendulum ((3.11)); k = (J2, I3, c, k2, k3, g, L1, mu2, mu3) */
-static void
+DMDL_INLINE static void
 f_rotarydoublependulum(const double *k, const double *x, const double *u, double *dx)
 {
-    const double t0 = sin(x[2]);
-    const double t1 = cos(x[2]);
-    const double t2 = sin(x[4]);
-    const double t3 = cos(x[4]);
-    const double t4 = sin((x[2] - x[4]));
+    const double t0 = dmdl_sin(x[2]);
+    const double t1 = dmdl_cos(x[2]);
+    const double t2 = dmdl_sin(x[4]);
+    const double t3 = dmdl_cos(x[4]);
+    const double t4 = dmdl_sin((x[2] - x[4]));
     const double t5 = x[1] * x[1];
     const double t6 = (((((-k[7]) * x[3]) - (((k[2] * x[5]) * x[5]) * t4)) + ((k[3] * k[5]) * t0)) - (((u[0] * k[3]) * k[6]) * t1)) + ((((k[0] * t0) * t1) + ((k[2] * t1) * t2)) * t5);
     const double t7 = (((((-k[8]) * x[5]) + (((k[2] * x[3]) * x[3]) * t4)) + ((k[4] * k[5]) * t2)) - (((u[0] * k[4]) * k[6]) * t3)) + ((((k[1] * t2) * t3) + ((k[2] * t0) * t3)) * t5);
-    const double t8 = k[2] * cos((x[2] - x[4]));
+    const double t8 = k[2] * dmdl_cos((x[2] - x[4]));
     const double t9 = (k[0] * k[1]) - (t8 * t8);
     dx[0] = x[1];
     dx[1] = u[0];
@@ -85,11 +87,11 @@ f_rotarydoublependulum(const double *k, const double *x, const double *u, double
 }
 
 /* dmdl.plants.chapter5:BallBeamCart ((5.2)); k = (m5, g, m3l3, I5, I3, Ib, F33) */
-static void
+DMDL_INLINE static void
 f_ballbeamcart(const double *k, const double *x, const double *u, double *dx)
 {
-    const double t0 = sin(x[2]);
-    const double t1 = cos(x[2]);
+    const double t0 = dmdl_sin(x[2]);
+    const double t1 = dmdl_cos(x[2]);
     const double t2 = (((u[0] * (((k[0] * x[4]) * t0) + (k[2] * t1))) - ((((2.0 * k[0]) * x[4]) * x[3]) * x[5])) + ((k[2] * k[1]) * t0)) - (((k[0] * k[1]) * x[4]) * t1);
     const double t3 = ((((-u[0]) * k[0]) * t1) + ((k[0] * x[4]) * (x[3] * x[3]))) - ((k[0] * k[1]) * t0);
     const double t4 = ((k[0] * (x[4] * x[4])) + k[3]) + k[4];
@@ -104,13 +106,13 @@ f_ballbeamcart(const double *k, const double *x, const double *u, double *dx)
 }
 
 /* dmdl.plants.chapter5:CartDoublePendulum ((5.6)); k = (J2, I3, c, k2, k3, g, L1, mu2, mu3) */
-static void
+DMDL_INLINE static void
 f_cartdoublependulum(const double *k, const double *x, const double *u, double *dx)
 {
-    const double t0 = sin((x[2] - x[4]));
-    const double t1 = ((((-k[7]) * x[3]) - (((k[2] * x[5]) * x[5]) * t0)) + ((k[3] * k[5]) * sin(x[2]))) - (((u[0] * k[3]) * k[6]) * cos(x[2]));
-    const double t2 = ((((-k[8]) * x[5]) + (((k[2] * x[3]) * x[3]) * t0)) + ((k[4] * k[5]) * sin(x[4]))) - (((u[0] * k[4]) * k[6]) * cos(x[4]));
-    const double t3 = k[2] * cos((x[2] - x[4]));
+    const double t0 = dmdl_sin((x[2] - x[4]));
+    const double t1 = ((((-k[7]) * x[3]) - (((k[2] * x[5]) * x[5]) * t0)) + ((k[3] * k[5]) * dmdl_sin(x[2]))) - (((u[0] * k[3]) * k[6]) * dmdl_cos(x[2]));
+    const double t2 = ((((-k[8]) * x[5]) + (((k[2] * x[3]) * x[3]) * t0)) + ((k[4] * k[5]) * dmdl_sin(x[4]))) - (((u[0] * k[4]) * k[6]) * dmdl_cos(x[4]));
+    const double t3 = k[2] * dmdl_cos((x[2] - x[4]));
     const double t4 = (k[0] * k[1]) - (t3 * t3);
     dx[0] = x[1];
     dx[1] = u[0];
@@ -139,8 +141,9 @@ static const ModelSpec MODELS[N_MODELS] = {
  * dop853.h is included first (the Python extension). */
 #ifdef DOP853_LANES
 #define DMDL_LANES(f, N, M)                                                                \
-    static void f##_lanes(const double *k, size_t ks, const double *X, const double *U,    \
-                          double *DX)                                                    \
+    DOP853_CLONES static void f##_lanes(const double *restrict k, size_t ks,               \
+                                        const double *restrict X, const double *restrict U,\
+                                        double *restrict DX)                               \
     {                                                                                    \
         for (size_t l = 0; l < DOP853_LANES; l++) {                                      \
             double x[N], u[(M) > 0 ? (M) : 1] = {0.0}, dx[N];                            \

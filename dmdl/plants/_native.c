@@ -738,8 +738,51 @@ native_rhs(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_NONE;
 }
 
+PyDoc_STRVAR(sincos_doc,
+"sincos(x, s, c)\n\n"
+"s[i], c[i] = sin x[i], cos x[i] as the compiled catalogue models compute them (dmdl_math.h:\n"
+"fdlibm's reduction and kernels, within an ulp; 0 and 1 for |x| >= 2**50, NaN for NaN and the\n"
+"infinities).  x, s and\n"
+"c: C-contiguous float64 buffers of one length; s and c writable.");
+
+static PyObject *
+native_sincos(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 3) {
+        PyErr_Format(PyExc_TypeError, "sincos() takes 3 arguments (x, s, c), got %zd", nargs);
+        return NULL;
+    }
+    Py_buffer x, sv, cv;
+    if (PyObject_GetBuffer(args[0], &x, PyBUF_SIMPLE) < 0) return NULL;
+    const Py_ssize_t count = x.len / (Py_ssize_t)sizeof(double);
+    PyBuffer_Release(&x);
+    if (get_f64(args[0], &x, count, 0, "x") < 0) return NULL;
+    if (get_f64(args[1], &sv, count, 1, "s") < 0) {
+        PyBuffer_Release(&x);
+        return NULL;
+    }
+    if (get_f64(args[2], &cv, count, 1, "c") < 0) {
+        PyBuffer_Release(&x);
+        PyBuffer_Release(&sv);
+        return NULL;
+    }
+    const double *xs = (const double *)x.buf;
+    double *ss = (double *)sv.buf, *cs = (double *)cv.buf;
+    for (Py_ssize_t i = 0; i < count; i++) {
+        double si, ci;
+        dmdl_sincos(xs[i], &si, &ci); /* x may alias s or c: read before either is written */
+        ss[i] = si;
+        cs[i] = ci;
+    }
+    PyBuffer_Release(&x);
+    PyBuffer_Release(&sv);
+    PyBuffer_Release(&cv);
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef native_methods[] = {
     {"rhs", (PyCFunction)(void (*)(void))native_rhs, METH_FASTCALL, rhs_doc},
+    {"sincos", (PyCFunction)(void (*)(void))native_sincos, METH_FASTCALL, sincos_doc},
     {NULL},
 };
 

@@ -72,3 +72,5 @@ class Integrator:
 
 def rhs(model_id: int, params: Sequence[float], x: NDArray[np.float64], u: NDArray[np.float64],
         out: NDArray[np.float64], /) -> None: ...
+def sincos(x: NDArray[np.float64], s: NDArray[np.float64], c: NDArray[np.float64], /) -> None:
+    """s, c = sin x, cos x elementwise, as the compiled catalogue models compute them."""

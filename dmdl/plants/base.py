@@ -217,7 +217,9 @@ class Plant:
         """``f`` at one real state ``(n,)`` and input ``(m,)``: the integrator's hot path.
 
         ``equations`` with Python floats and :mod:`math`, several times faster than the batched
-        numpy path for the small states of the thesis, and the same bits as the compiled path.
+        numpy path for the small states of the thesis.  The compiled path is this one traced
+        into C: the same bits for a user plant, and within rounding for a catalogue model (whose C
+        has dmdl's own sine and cosine; see :mod:`dmdl.plants.model`).
         """
         eqs = self._scalar_equations
         if eqs is None:

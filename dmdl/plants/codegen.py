@@ -5,7 +5,9 @@
 compiled integrator :mod:`dmdl.plants._native` includes.  The file is checked in (an install
 needs only a C compiler) and ``tests/test_codegen.py`` fails when it differs from what this
 module generates, so a model edited without regenerating cannot ship.  ``--check`` exits 1 when
-the file is stale instead of writing it.
+the file is stale instead of writing it.  The catalogue's fields call dmdl's own sine and cosine
+(``dmdl_math.h``) and are inlined into each model's 8-row loop for the batch engine, which the
+compiler vectorises with the same bits.
 
 A plant from outside the catalogue (an entry point of the group ``dmdl.plants``) written in the
 same form is compiled on first use by :func:`compiled_model`: the same C, built with the system's
@@ -59,8 +61,10 @@ def _literal(v: float) -> str:
     return f"({r})" if r.startswith("-") else r
 
 
-def _emit_body(tr: Trace) -> list[str]:
-    """The statements of the function body: one temporary per node used more than once."""
+def _emit_body(tr: Trace, functions: dict[str, str] | None = None) -> list[str]:
+    """The statements of the function body: one temporary per node used more than once.
+    ``functions`` renames math functions (``{"sin": "dmdl_sin"}``); the rest keep their C names."""
+    rename = functions or {}
     uses = [0] * len(tr.tape)
     for node in tr.tape:
         for a in node.args:
@@ -89,7 +93,7 @@ def _emit_body(tr: Trace) -> list[str]:
             return f"({a[0]} {_BINARY[node.op]} {a[1]})"
         if node.op == "neg":
             return f"(-{a[0]})"
-        return f"{node.op}({', '.join(a)})"  # pow and the math functions keep their C names
+        return f"{rename.get(node.op, node.op)}({', '.join(a)})"
 
     for node in tr.tape:
         if node.op in ("x", "u", "k", "const") or uses[node.index] < 2:
@@ -116,15 +120,15 @@ def _strip(text: str) -> str:
     return text[1:-1]
 
 
-def c_function(name: str, tr: Trace, comment: str = "") -> str:
-    """The C function ``name`` of a traced model."""
+def c_function(name: str, tr: Trace, comment: str = "", functions: dict[str, str] | None = None) -> str:
+    """The C function ``name`` of a traced model; ``functions`` renames math functions in it."""
     head = f"/* {comment} */\n" if comment else ""
     args = ("const double *k, const double *x, const double *u, double *dx")
     unused = []
     for what in ("k", "x", "u"):
         if not any(node.op == what for node in tr.tape):
             unused.append(f"    (void){what};")
-    body = "\n".join(unused + _emit_body(tr))
+    body = "\n".join(unused + _emit_body(tr, functions))
     return f"{head}static void\n{name}({args})\n{{\n{body}\n}}\n"
 
 
@@ -142,6 +146,10 @@ def _c_ident(key: str) -> str:
 
 
 # -- the catalogue -----------------------------------------------------------------------------
+
+#: The catalogue's sine and cosine: dmdl's own (dmdl_math.h), whose bits do not change when the
+#: batch engine's 8-lane fields are vectorised; a user plant compiled on first use keeps libm's.
+_TRIG = {"sin": "dmdl_sin", "cos": "dmdl_cos"}
 
 
 def generate_catalogue() -> str:
@@ -162,13 +170,16 @@ def generate_catalogue() -> str:
         "#ifndef DMDL_MODELS_H",
         "#define DMDL_MODELS_H",
         "",
+        "#include \"dmdl_math.h\" /* dmdl_sin, dmdl_cos: the same bits scalar and vectorised */",
+        "",
     ]
     rows, lanes, lane_rows = [], [], []
     for key, (name, plant) in seen.items():
         tr = _trace_plant(plant)
         ident = _c_ident(key)
         consts = " ".join(tr.constants)
-        parts.append(c_function(ident, tr, f"{key} ({plant.source}); k = ({', '.join(tr.constants)})"))
+        fn = c_function(ident, tr, f"{key} ({plant.source}); k = ({', '.join(tr.constants)})", _TRIG)
+        parts.append(fn.replace("static void\n", "DMDL_INLINE static void\n", 1))
         rows.append(f'    {{"{key}", {ident}, {tr.n}, {tr.m}, {len(tr.constants)}, "{consts}"}},')
         lanes.append(f"DMDL_LANES({ident}, {tr.n}, {tr.m})")
         lane_rows.append(f"    {ident}_lanes,")
@@ -184,8 +195,9 @@ def generate_catalogue() -> str:
         " * dop853.h is included first (the Python extension). */",
         "#ifdef DOP853_LANES",
         "#define DMDL_LANES(f, N, M)                                                                \\",
-        "    static void f##_lanes(const double *k, size_t ks, const double *X, const double *U,    \\",
-        "                          double *DX)                                                    \\",
+        "    DOP853_CLONES static void f##_lanes(const double *restrict k, size_t ks,               \\",
+        "                                        const double *restrict X, const double *restrict U,\\",
+        "                                        double *restrict DX)                               \\",
         "    {                                                                                    \\",
         "        for (size_t l = 0; l < DOP853_LANES; l++) {                                      \\",
         "            double x[N], u[(M) > 0 ? (M) : 1] = {0.0}, dx[N];                            \\",

@@ -428,7 +428,62 @@ dop853_sample_keep(dop853 *s, double t0, double t1, const double *y0, const doub
 #define MAXM DOP853_LANES_MAX_M
 #define MAXK 16 /* constants per row copied into the lanes' own buffer */
 
-int
+/* LN doubles as one value (a GCC and clang vector extension; the build's flags are theirs):
+ * + - * / on it are the IEEE operations lane by lane, compiled to whatever vectors the target
+ * has.  may_alias and an 8-byte alignment: it overlays the double arrays below in place. */
+typedef double lanes_v __attribute__((vector_size(LN * sizeof(double)), may_alias, aligned(8)));
+
+/* One Dormand-Prince 8(5,3) step in every lane, dop853_advance()'s arithmetic: the new states
+ * yn and their field fn, the stages K, and each lane's two error sums e5 and e3.  Each operation
+ * on a lanes_v is that operation in every lane, and each lane's sums add their terms in
+ * dop853_advance()'s order (the coordinates' sums are interleaved, which changes no sum: a
+ * chain of dependent additions per coordinate would wait on each addition's latency). */
+static inline __attribute__((always_inline)) void
+lanes_step(const int n, dop853_rhs_lanes fl, const double *kb, size_t ks, const double *uw, const double *hh,
+           double atol, double rtol, const double *y, const double *fy, double *yn, double *fn, double *ys,
+           double *K, double *e5, double *e3)
+{
+    const size_t col = (size_t)n * LN;
+    lanes_v hv;
+    memcpy(&hv, hh, sizeof hv);
+    const lanes_v *Kv = (const lanes_v *)K, *yv = (const lanes_v *)y;
+    lanes_v *ysv = (lanes_v *)ys, *ynv = (lanes_v *)yn;
+    lanes_v acc[MAXN];
+    memcpy(K, fy, col * sizeof(double));
+    for (int sg = 1; sg < N_STAGES; sg++) {
+        const double *a = DOP_A[sg];
+        for (int i = 0; i < n; i++) acc[i] = (lanes_v){0.0};
+        for (int j = 0; j < sg; j++)
+            for (int i = 0; i < n; i++) acc[i] += a[j] * Kv[j * n + i];
+        for (int i = 0; i < n; i++) ysv[i] = yv[i] + hv * acc[i];
+        fl(kb, ks, ys, uw, K + (size_t)sg * col);
+    }
+    for (int i = 0; i < n; i++) acc[i] = (lanes_v){0.0};
+    for (int j = 0; j < N_STAGES; j++)
+        for (int i = 0; i < n; i++) acc[i] += DOP_B[j] * Kv[j * n + i];
+    for (int i = 0; i < n; i++) ynv[i] = yv[i] + hv * acc[i];
+    fl(kb, ks, yn, uw, fn);
+    memcpy(K + (size_t)N_STAGES * col, fn, col * sizeof(double));
+    lanes_v a5[MAXN], a3[MAXN];
+    for (int i = 0; i < n; i++) a5[i] = a3[i] = (lanes_v){0.0};
+    for (int j = 0; j <= N_STAGES; j++)
+        for (int i = 0; i < n; i++) {
+            a5[i] += DOP_E5[j] * Kv[j * n + i];
+            a3[i] += DOP_E3[j] * Kv[j * n + i];
+        }
+    lanes_v e5v = {0.0}, e3v = {0.0};
+    for (int i = 0; i < n; i++) {
+        lanes_v sc;
+        for (size_t l = 0; l < LN; l++) sc[l] = atol + np_maximum(fabs(y[i * LN + l]), fabs(yn[i * LN + l])) * rtol;
+        const lanes_v q5 = a5[i] / sc, q3 = a3[i] / sc;
+        e5v += q5 * q5;
+        e3v += q3 * q3;
+    }
+    memcpy(e5, &e5v, sizeof e5v);
+    memcpy(e3, &e3v, sizeof e3v);
+}
+
+DOP853_CLONES int
 dop853_sample_rows(dop853 *s, dop853_rhs_lanes fl, double t0, double t1, size_t rows, const double *Y,
                    const double *U, const double *P, size_t np, double *OUT, double *H, long long *ST,
                    double *FT)
@@ -443,7 +498,6 @@ dop853_sample_rows(dop853 *s, dop853_rhs_lanes fl, double t0, double t1, size_t 
     const double h_cap = span > 0 ? py_min(s->max_step, 4.0 * span) : s->max_step;
     const double t_end = t1 - 1e-14 * py_max(1.0, fabs(t1));
     const size_t ks = P != NULL ? np : 0;
-    const size_t col = (size_t)n * LN; /* doubles in one vector of all lanes */
     double cur_ft = s->fault_t;
     int ret = DOP853_OK;
 
@@ -505,40 +559,15 @@ dop853_sample_rows(dop853 *s, dop853_rhs_lanes fl, double t0, double t1, size_t 
                 else
                     hh[l] = 0.0; /* a lane that waits: its numbers are computed and dropped */
             }
-            /* one Dormand-Prince 8(5,3) step in every lane, dop853_advance()'s arithmetic */
-            memcpy(K, fy, col * sizeof(double));
-            for (int sg = 1; sg < N_STAGES; sg++) {
-                const double *a = DOP_A[sg];
-                for (int i = 0; i < n; i++)
-                    for (size_t l = 0; l < LN; l++) {
-                        double acc = 0.0;
-                        for (int j = 0; j < sg; j++) acc += a[j] * K[(size_t)j * col + i * LN + l];
-                        ys[i * LN + l] = y[i * LN + l] + hh[l] * acc;
-                    }
-                fl(kb, ks, ys, uw, K + (size_t)sg * col);
+            switch (n) { /* the step with n a constant: its sums unrolled, held in registers */
+#define LANES_STEP(N)                                                                              \
+    case N:                                                                                        \
+        lanes_step(N, fl, kb, ks, uw, hh, atol, rtol, y, fy, yn, fn, ys, K, e5, e3);               \
+        break;
+                LANES_STEP(1) LANES_STEP(2) LANES_STEP(3) LANES_STEP(4)
+                LANES_STEP(5) LANES_STEP(6) LANES_STEP(7) LANES_STEP(8)
+#undef LANES_STEP
             }
-            for (int i = 0; i < n; i++)
-                for (size_t l = 0; l < LN; l++) {
-                    double acc = 0.0;
-                    for (int j = 0; j < N_STAGES; j++) acc += DOP_B[j] * K[(size_t)j * col + i * LN + l];
-                    yn[i * LN + l] = y[i * LN + l] + hh[l] * acc;
-                }
-            fl(kb, ks, yn, uw, fn);
-            memcpy(K + (size_t)N_STAGES * col, fn, col * sizeof(double));
-            for (size_t l = 0; l < LN; l++) e5[l] = e3[l] = 0.0;
-            for (int i = 0; i < n; i++)
-                for (size_t l = 0; l < LN; l++) {
-                    const double sc = atol + np_maximum(fabs(y[i * LN + l]), fabs(yn[i * LN + l])) * rtol;
-                    double a5 = 0.0, a3 = 0.0;
-                    for (int j = 0; j <= N_STAGES; j++) {
-                        a5 += DOP_E5[j] * K[(size_t)j * col + i * LN + l];
-                        a3 += DOP_E3[j] * K[(size_t)j * col + i * LN + l];
-                    }
-                    a5 /= sc;
-                    a3 /= sc;
-                    e5[l] += a5 * a5;
-                    e3[l] += a3 * a3;
-                }
             /* each lane's acceptance and step size, as dop853_advance() decides them */
             any = 0;
             for (size_t l = 0; l < w; l++) {

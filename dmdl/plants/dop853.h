@@ -165,13 +165,26 @@ int dop853_sample_keep(dop853 *s, double t0, double t1, const double *y0, const 
 /* Rows integrated side by side by dop853_sample_rows(), and the largest state and input sizes
  * it takes (larger models go row by row through dop853_sample_keep()). */
 #define DOP853_LANES 8
+
+/* The 8-lane code compiled also for AVX-512 and AVX2 and chosen when the program starts (GCC's
+ * target_clones, an ELF ifunc), so it is vectorised on the machine that runs it and still runs
+ * on any x86-64.  The bits do not depend on the clone: no fused multiply-adds
+ * (-ffp-contract=off), and vector adds, multiplies, divides and square roots round as scalar
+ * ones do. */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__ELF__) && \
+    !defined(DOP853_NO_CLONES)
+#define DOP853_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
+#else
+#define DOP853_CLONES
+#endif
 #define DOP853_LANES_MAX_N 8
 #define DOP853_LANES_MAX_M 4
 
 /* The vector field of DOP853_LANES rows at once, in columns: lane l's state is
  * x[i * DOP853_LANES + l] (i < n), its input u[j * DOP853_LANES + l] (j < m), its constants
- * k + l * kstride; dx is laid out as x.  Every lane is evaluated, used or not.  Each lane must
- * give the bits f gives for it alone (the generated block of a catalogue model calls f). */
+ * k + l * kstride; dx is laid out as x and overlaps neither x nor u.  Every lane is evaluated,
+ * used or not.  Each lane must give the bits f gives for it alone (the generated block of a
+ * catalogue model inlines f). */
 typedef void (*dop853_rhs_lanes)(const double *k, size_t kstride, const double *x, const double *u, double *dx);
 
 /* dop853_sample_keep(s, t0, t1, Y[i], U[i], 0, OUT[i]) for rows i < rows, each its own

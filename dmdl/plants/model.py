@@ -18,8 +18,13 @@ be one straight-line formula (it is traced into C).  The same function is then
    public :meth:`Plant.f`, and, with complex arrays, the complex-step linearisation
    :meth:`Plant.linearize`);
 3. the **compiled path**: traced with :class:`Expr` symbols into a C function, operation for
-   operation in the order Python evaluates them (:mod:`dmdl.plants.codegen`).  With
-   ``-ffp-contract=off`` the C function returns the same bits as the scalar path.
+   operation in the order Python evaluates them (:mod:`dmdl.plants.codegen`), built with
+   ``-ffp-contract=off`` (no fused multiply-adds).  A user plant's C calls libm and returns the
+   scalar path's bits.  The catalogue's calls dmdl's own sine and cosine
+   (``dmdl/plants/dmdl_math.h``, within an ulp of libm's), whose bits do not change when the
+   batch engine vectorises the field over 8 rows: it returns the bits of the scalar path
+   evaluated with that sine and cosine (``tests/trig_reference.py``), and agrees with the plain
+   scalar path to rounding.
 
 So a change to a model is one edit: ``python -m dmdl.plants.codegen`` regenerates the compiled
 catalogue models (``dmdl/plants/_models.h``; a test fails when it is stale), and a user's plant in

@@ -15,6 +15,7 @@
  * Each prints one line per result, "key value ...", numbers with 17 significant digits.
  */
 
+#include "dmdl_math.h" /* the catalogue's sine (plain C too) */
 #include "dop853.h"
 
 #include <math.h>
@@ -31,12 +32,12 @@ oscillator(const double *k, const double *x, const double *u, double *dx)
     dx[1] = -k[0] * x[0];
 }
 
-/* k[0] = damping; the held input u[0] */
+/* k[0] = damping; the held input u[0]; the catalogue's pendulum, with its sine */
 static void
 pendulum(const double *k, const double *x, const double *u, double *dx)
 {
     dx[0] = x[1];
-    dx[1] = -k[0] * x[1] - sin(x[0]) + u[0];
+    dx[1] = -k[0] * x[1] - dmdl_sin(x[0]) + u[0];
 }
 
 static void
