@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from dmdl.control.base import wrapped_error
+from dmdl.control.base import wrap_pi, wrapped_error
 from dmdl.control.certify import certified_region
 from dmdl.control.hold import HoldController
 from dmdl.control.lqr import lqr
@@ -30,6 +30,25 @@ def test_wrap_edges_match_python_modulo():
     # exactly +-pi, multiples of 2 pi and -0.0 go where Python's % puts them
     for e in (math.pi, -math.pi, 2 * math.pi, -2 * math.pi, -0.0, 0.0, 1e-300, 101 * math.pi):
         assert wrapped_error(np.array([e]), np.zeros(1), (0,))[0] == (e + math.pi) % (2 * math.pi) - math.pi
+
+
+def test_the_batch_wrap_has_the_bits_of_python_modulo():
+    # wrap_pi (the batch laws and region guards) against Python's own % on floats, the single
+    # run's wrap: random angles over many turns, tiny ones, and each branch's edges and their
+    # neighbours, non-finite and huge values included
+    rng = np.random.default_rng(5)
+    pi, tau = math.pi, 2 * math.pi
+    edges = np.array([0.0, -0.0, pi, -pi, tau, -tau, 3 * pi, -3 * pi, tau - pi, -tau - pi, 2 * tau - pi,
+                      3 * tau - pi, math.nan, math.inf, -math.inf, 1e300, -1e300, 5e-324, -5e-324])
+    v = np.concatenate([rng.uniform(-40.0, 40.0, 20_000), rng.normal(0.0, 1e-3, 2_000), edges,
+                        np.nextafter(edges, math.inf), np.nextafter(edges, -math.inf)])
+    with np.errstate(invalid="ignore"):
+        got = wrap_pi(v)
+    want = np.array([(e + pi) % tau - pi if math.isfinite(e) else math.nan for e in v.tolist()])
+    fin = np.isfinite(want)
+    assert np.array_equal(np.isnan(got), ~fin)  # NaN where % gives NaN (its sign bit may differ)
+    assert got[fin].tobytes() == want[fin].tobytes()
+    assert np.all(np.abs(got[fin]) <= pi)  # [-pi, pi), or pi itself where w + 2 pi rounds up to 2 pi
 
 
 def _hold(plant_name: str, point: str):

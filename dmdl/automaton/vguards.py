@@ -40,9 +40,8 @@ from dmdl.automaton.guards import (
     NotSpec,
     lower,
 )
+from dmdl.control.base import wrap_pi
 from dmdl.plants.base import Plant, wrap_angle
-
-_PI, _TAU = math.pi, 2.0 * math.pi
 
 
 class BatchGuard:
@@ -206,11 +205,7 @@ def _quadratic(X: NDArray, c: NDArray, ang_i: list[int], MT: NDArray) -> tuple[N
     ``np.sum((dx @ M.T) * dx, axis=1)``, whose row sums it adds in the same order."""
     dx = X - c
     for i in ang_i:
-        col = dx[:, i].copy()
-        col += _PI
-        np.remainder(col, _TAU, out=col)
-        col -= _PI
-        dx[:, i] = col
+        dx[:, i] = wrap_pi(dx[:, i])
     p = dx @ MT
     p *= dx
     q = p[:, 0].copy()

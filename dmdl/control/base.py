@@ -13,7 +13,7 @@ mode transitions, with ``phase_reason`` as the guard's description.
 
 from __future__ import annotations
 
-__all__ = ["Controller", "LinearFeedback", "BatchController", "wrapped_error"]
+__all__ = ["Controller", "LinearFeedback", "BatchController", "wrap_pi", "wrapped_error"]
 
 import math
 
@@ -22,6 +22,25 @@ from numpy.typing import ArrayLike, NDArray
 
 
 _PI, _TAU = math.pi, 2.0 * math.pi
+
+
+def wrap_pi(v: NDArray) -> NDArray[np.float64]:
+    """``(v + pi) % (2 pi) - pi`` elementwise (a new array), with the bits of numpy's and
+    Python's ``%``, which every single run's wrap uses, at about half of ``np.remainder``'s cost.
+
+    ``%`` is C's ``fmod`` (exact) plus the divisor when the signs differ.  For ``w = v + pi`` in
+    ``[-2 pi, 4 pi)`` that is ``w`` itself (``0 <= w < 2 pi``), ``w - 2 pi`` (``2 pi <= w``: exact
+    by Sterbenz's lemma, as fmod's result is) or the rounded ``w + 2 pi`` (``w < 0``: fmod gives
+    ``w``, and ``%`` adds the divisor); ``w = -2 pi`` gives ``+0`` both ways.  Other values (and
+    NaN, the infinities) go through ``np.remainder``.
+    """
+    w = np.asarray(v, dtype=float) + _PI
+    r = np.where(w >= _TAU, w - _TAU, np.where(w < 0.0, w + _TAU, w))
+    odd = ~((w >= -_TAU) & (w < 2.0 * _TAU))
+    if odd.any():
+        r[odd] = np.remainder(w[odd], _TAU)
+    r -= _PI
+    return r
 
 
 def wrapped_error(x: NDArray, point: NDArray, angle_index: tuple[int, ...]) -> NDArray[np.float64]:
@@ -160,5 +179,5 @@ class _BatchLinear(BatchController):
     def __call__(self, rows: NDArray, t: float, X: NDArray) -> NDArray:
         e = X - self.x0
         if self.wrap:
-            e[:, self.wrap] = (e[:, self.wrap] + _PI) % _TAU - _PI
+            e[:, self.wrap] = wrap_pi(e[:, self.wrap])
         return self.u0 - e @ self.KT
