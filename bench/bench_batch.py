@@ -59,6 +59,23 @@ def case(name: str, source: str, width: str, n: int, loop_n: int, workers: int) 
     plan = res.plan
     remember_plan(source, name, 0, plan)
     pert = Perturbations((parse_perturb(width, plan.plant),))
+    statuses: list[str] = []
+
+    def single_runs(ks: range) -> float:
+        # the loop: single runs of samples ks, in this process
+        t1 = time.perf_counter()
+        for k in ks:
+            x0, plant, _ = sample_setup(plan, pert, 1, k)
+            p = copy.copy(plan)
+            p.x0, p.atoms = x0, list(plan.atoms)
+            r = Executor(p, SimBackend(plant, plan.rate_hz, u_max=plan.u_max)).run()
+            statuses.append(r.status)
+        return time.perf_counter() - t1
+
+    # half the loop before the batch and half after: this machine's speed drifts within seconds,
+    # and the ratio should not depend on which of the two ran in a faster moment
+    half = loop_n // 2
+    loop = single_runs(range(half))
     before = os.times()
     t0 = time.perf_counter()
     v = verify(source, name, pert, n, seed=1, workers=workers)
@@ -66,16 +83,7 @@ def case(name: str, source: str, width: str, n: int, loop_n: int, workers: int) 
     # the batch's CPU time: its workers' (children, counted once they are joined) and this process's
     after = os.times()
     cpu = sum(getattr(after, f) - getattr(before, f) for f in ("user", "system", "children_user", "children_system"))
-    # the loop: single runs of the first loop_n samples, in this process
-    t1 = time.perf_counter()
-    statuses = []
-    for k in range(loop_n):
-        x0, plant, _ = sample_setup(plan, pert, 1, k)
-        p = copy.copy(plan)
-        p.x0, p.atoms = x0, list(plan.atoms)
-        r = Executor(p, SimBackend(plant, plan.rate_hz, u_max=plan.u_max)).run()
-        statuses.append(r.status)
-    loop = time.perf_counter() - t1
+    loop += single_runs(range(half, loop_n))
     failed = {f["sample"] for f in v.failures}
     agree = sum((s == "completed") == (k not in failed) for k, s in enumerate(statuses))
     per_loop = loop / loop_n

@@ -265,12 +265,15 @@ def run_chunk(job: ChunkJob) -> ChunkResult:
 
 
 def clopper_pearson(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    """The two-sided Clopper-Pearson interval of a binomial proportion (exact, conservative)."""
-    from scipy.stats import beta
+    """The two-sided Clopper-Pearson interval of a binomial proportion (exact, conservative):
+    the quantiles of Beta distributions, through the inverse of the regularised incomplete beta
+    function: ``scipy.stats.beta.ppf``'s quantile (equal to the bit on 20 000 cases tried)
+    without the second it takes to import scipy.stats, a third of 10^4 swing-ups' wall time."""
+    from scipy.special import betaincinv
 
     a = 1.0 - confidence
-    lo = 0.0 if successes == 0 else float(beta.ppf(a / 2, successes, n - successes + 1))
-    hi = 1.0 if successes == n else float(beta.ppf(1 - a / 2, successes + 1, n - successes))
+    lo = 0.0 if successes == 0 else float(betaincinv(successes, n - successes + 1, a / 2))
+    hi = 1.0 if successes == n else float(betaincinv(successes + 1, n - successes, 1 - a / 2))
     return lo, hi
 
 
