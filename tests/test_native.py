@@ -730,3 +730,71 @@ def test_the_bits_do_not_depend_on_the_vector_instructions(tmp_path):
         for name in LANE_MODELS:
             for lanes in (0, 1):
                 assert_same_trace(reference[name], lanes_trace(module, name, lanes))
+
+
+# -- the region guards' quadratic form ------------------------------------------------------
+
+
+def _quadratic_reference(x: list[float], c: list[float], M: np.ndarray, angles: tuple[int, ...]) -> tuple[float, list[float]]:
+    # Python floats, in index order: the wrap is the single run's ((d + pi) % (2 pi) - pi)
+    d = [xi - ci for xi, ci in zip(x, c)]
+    for i in angles:
+        d[i] = (d[i] + math.pi) % (2 * math.pi) - math.pi
+    n = len(d)
+    q = 0.0
+    for j in range(n):
+        p = float(M[j, 0]) * d[0]
+        for i in range(1, n):
+            p += float(M[j, i]) * d[i]
+        q = p * d[0] if j == 0 else q + p * d[j]
+    return q, d
+
+
+@pytest.mark.parametrize("n, angles", [(2, (0,)), (4, (0, 2)), (6, (2, 4)), (7, (0, 6)), (3, ())])
+def test_quadratic_is_the_guards_form_in_index_order(n, angles):
+    from dmdl.automaton.vguards import _quadratic
+
+    rng = np.random.default_rng(n)
+    A = rng.normal(size=(n, n))
+    M = A @ A.T
+    c = rng.normal(size=n)
+    X = rng.normal(0.0, 1.0, (500, n))
+    X[:100] *= 40.0  # angles many turns away, outside the wrap's short path
+    X[100, :] = c  # dx = 0
+    q, dx = np.empty(500), np.empty_like(X)
+    _native.quadratic(X, c, M, angles, q, dx)
+    for r in range(500):
+        qr, dr = _quadratic_reference(X[r].tolist(), c.tolist(), M, angles)
+        assert q[r] == qr and dx[r].tolist() == dr, r
+    # numpy's form (without the core): the same dx to the bit, q to rounding (BLAS's order)
+    qn, dxn = _quadratic(X, c, list(angles), np.ascontiguousarray(M.T))
+    assert dx.tobytes() == dxn.tobytes()
+    np.testing.assert_allclose(q, qn, rtol=1e-12, atol=1e-12 * np.abs(qn).max())
+
+
+def test_quadratic_checks_its_arguments():
+    M, c, X = np.eye(2), np.zeros(2), np.zeros((3, 2))
+    q, dx = np.empty(3), np.empty((3, 2))
+    with pytest.raises(TypeError, match="6 arguments"):
+        _native.quadratic(X, c, M, (0,), q)
+    with pytest.raises(ValueError, match="index 2 is not a coordinate"):
+        _native.quadratic(X, c, M, (2,), q, dx)
+    with pytest.raises(TypeError, match="M: expected 4 float64 values"):
+        _native.quadratic(X, c, np.eye(3), (0,), q, dx)
+    with pytest.raises(TypeError, match="dx: expected 6 float64 values"):
+        _native.quadratic(X, c, M, (0,), q, np.empty((2, 2)))
+
+
+def test_the_guards_use_the_core_unless_told_not_to(monkeypatch):
+    from dmdl.automaton.vguards import quadratic_form
+
+    M, c = np.diag([1.0, 4.0]), np.zeros(2)
+    X = np.array([[1.0, 1.0], [3 * math.pi, 0.5]])
+    fast = quadratic_form(M, c, [0])
+    monkeypatch.setenv("DMDL_NATIVE", "0")
+    slow = quadratic_form(M, c, [0])
+    assert fast.__name__ == "compiled" and slow.__name__ == "<lambda>"
+    for f in (fast, slow):
+        q, dx = f(X)
+        assert q.tolist() == [5.0, pytest.approx(math.pi**2 + 1.0, rel=1e-15)]
+        assert dx[1, 0] == pytest.approx(-math.pi)

@@ -17,7 +17,7 @@ trajectory, which then faults with kind ``trigger`` as a single run does.
 
 from __future__ import annotations
 
-__all__ = ["BatchGuard", "lower_batch", "region_margin"]
+__all__ = ["BatchGuard", "lower_batch", "quadratic_form", "region_margin"]
 
 import math
 from typing import Any
@@ -200,9 +200,9 @@ class _Not(_Composite):
 
 def _quadratic(X: NDArray, c: NDArray, ang_i: list[int], MT: NDArray) -> tuple[NDArray, NDArray]:
     """``dx' M dx`` per row of ``X (k, n)`` and ``dx``: ``dx = X - c`` with the angles ``ang_i``
-    wrapped to ``[-pi, pi)``, ``MT = M'``.  The hot path of every hold's region guard, so each
-    step works on contiguous columns: a third less time than the plain expression
-    ``np.sum((dx @ M.T) * dx, axis=1)``, whose row sums it adds in the same order."""
+    wrapped to ``[-pi, pi)``, ``MT = M'``.  The numpy form (without the compiled core, or with
+    ``DMDL_NATIVE=0``): each step works on contiguous columns, a third less time than the plain
+    expression ``np.sum((dx @ M.T) * dx, axis=1)``, whose row sums it adds in the same order."""
     dx = X - c
     for i in ang_i:
         dx[:, i] = wrap_pi(dx[:, i])
@@ -214,6 +214,32 @@ def _quadratic(X: NDArray, c: NDArray, ang_i: list[int], MT: NDArray) -> tuple[N
     return q, dx
 
 
+def quadratic_form(M: NDArray, c: NDArray, ang_i: list[int]) -> Any:
+    """``X (k, n) -> (q, dx)``, :func:`_quadratic` for one region: in C when the compiled core is
+    there (``dmdl.plants._native.quadratic``: the same wrap, to the bit, and the sums in index
+    order, not in whichever order a BLAS kernel picks), a tenth of numpy's time on the hot path
+    of every hold's region guard; else in numpy."""
+    import os
+
+    from dmdl.plants import integrate
+
+    M = np.ascontiguousarray(M, dtype=float)
+    c = np.ascontiguousarray(c, dtype=float)
+    native = integrate._native
+    if native is None or os.environ.get("DMDL_NATIVE", "1").strip() == "0":
+        MT = np.ascontiguousarray(M.T)
+        return lambda X: _quadratic(X, c, ang_i, MT)
+    angles = tuple(ang_i)
+
+    def compiled(X: NDArray) -> tuple[NDArray, NDArray]:
+        X = np.ascontiguousarray(X, dtype=float)
+        q, dx = np.empty(X.shape[0]), np.empty_like(X)
+        native.quadratic(X, c, M, angles, q, dx)
+        return q, dx
+
+    return compiled
+
+
 def region_margin(region: Any) -> Any:
     """``region.guard_margin`` on a batch ``X (k, n) -> (k,)``: the closed forms of
     :meth:`dmdl.control.certify.CertifiedRegion.guard_margin` and
@@ -223,10 +249,10 @@ def region_margin(region: Any) -> Any:
 
     if isinstance(region, CertifiedRegion) and not region.empty:
         M, r0, ang, c0 = region._fast
-        MT, ang_i = np.ascontiguousarray(M.T), list(ang)
+        quad = quadratic_form(M, c0, list(ang))
 
         def certified(X: NDArray) -> NDArray:
-            q = _quadratic(X, c0, ang_i, MT)[0]
+            q = quad(X)[0]
             np.maximum(q, 0.0, out=q)
             np.sqrt(q, out=q)
             m = r0 - q
@@ -238,12 +264,12 @@ def region_margin(region: Any) -> Any:
             and (region.stationary is None or region.stationary.kind == "line")):
         region.guard_margin(np.asarray(region.center, dtype=float))  # builds region._fast
         M, r0, ang, c = region._fast
-        MT, ang_i = np.ascontiguousarray(M.T), list(ang)
+        quad = quadratic_form(M, c, list(ang))
         limit = region.limit
         box = getattr(region, "_box_scale", None)
 
         def linear(X: NDArray) -> NDArray:
-            q, dx = _quadratic(X, c, ang_i, MT)
+            q, dx = quad(X)
             m = r0 - np.sqrt(np.maximum(q, 0.0))
             if limit is not None:
                 m = np.minimum(m, np.min(box * (limit - np.abs(dx)), axis=1))

@@ -780,7 +780,133 @@ native_sincos(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nar
     Py_RETURN_NONE;
 }
 
+PyDoc_STRVAR(quadratic_doc,
+"quadratic(X, c, M, angles, q, dx)\n\n"
+"The region guards' quadratic form for k rows at once: dx[r] = X[r] - c with the coordinates in\n"
+"angles (a sequence of indices) wrapped to [-pi, pi) as Python's (d + pi) % (2 pi) - pi wraps\n"
+"them, and q[r] = sum_j (sum_i M[j][i] dx[r][i]) dx[r][j], both sums in index order.  X, dx:\n"
+"k x n; c: n; M: n x n (row-major); q: k; all C-contiguous float64, q and dx writable.");
+
+/* Python's float (v + pi) % (2 pi) - pi: C's fmod (exact) plus the divisor when the signs
+ * differ, and +0 for a zero remainder (CPython's float_rem).  For w in [-2 pi, 4 pi) that is
+ * w, w - 2 pi (exact, Sterbenz) or the rounded w + 2 pi: no fmod on the common path. */
+static double
+wrap_pi(double d)
+{
+    const double pi = 3.141592653589793, tau = 6.283185307179586;
+    const double w = d + pi;
+    double mod;
+    if (w >= 0.0 && w < tau)
+        mod = w;
+    else if (w >= tau && w < 2.0 * tau)
+        mod = w - tau;
+    else if (w < 0.0 && w >= -tau)
+        mod = w + tau;
+    else {
+        mod = fmod(w, tau);
+        if (mod != 0.0) {
+            if (mod < 0.0) mod += tau;
+        }
+        else
+            mod = copysign(0.0, tau);
+    }
+    return mod - pi;
+}
+
+static inline __attribute__((always_inline)) void
+quad_rows(const int n, Py_ssize_t k, const double *xs, const double *cs, const double *ms, const int *ang,
+          double *qs, double *ds)
+{
+    for (Py_ssize_t r = 0; r < k; r++) {
+        double d[MAX_STATES];
+        for (int i = 0; i < n; i++) {
+            d[i] = xs[r * n + i] - cs[i];
+            if (ang[i]) d[i] = wrap_pi(d[i]);
+        }
+        double acc = 0.0;
+        for (int j = 0; j < n; j++) {
+            double pj = ms[j * n] * d[0];
+            for (int i = 1; i < n; i++) pj += ms[j * n + i] * d[i];
+            acc = j == 0 ? pj * d[0] : acc + pj * d[j];
+        }
+        qs[r] = acc;
+        for (int i = 0; i < n; i++) ds[r * n + i] = d[i]; /* after reading X: dx may alias it */
+    }
+}
+
+static PyObject *
+native_quadratic(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 6) {
+        PyErr_Format(PyExc_TypeError, "quadratic() takes 6 arguments (X, c, M, angles, q, dx), got %zd", nargs);
+        return NULL;
+    }
+    Py_buffer cv;
+    if (PyObject_GetBuffer(args[1], &cv, PyBUF_SIMPLE) < 0) return NULL;
+    const Py_ssize_t n = cv.len / (Py_ssize_t)sizeof(double);
+    PyBuffer_Release(&cv);
+    if (n < 1 || n > MAX_STATES) {
+        PyErr_Format(PyExc_ValueError, "c: expected 1 to %d coordinates, got %zd", MAX_STATES, n);
+        return NULL;
+    }
+    Py_buffer qv;
+    if (PyObject_GetBuffer(args[4], &qv, PyBUF_SIMPLE) < 0) return NULL;
+    const Py_ssize_t k = qv.len / (Py_ssize_t)sizeof(double);
+    PyBuffer_Release(&qv);
+    int ang[MAX_STATES] = {0};
+    PyObject *seq = PySequence_Fast(args[3], "angles: expected a sequence of coordinate indices");
+    if (seq == NULL) return NULL;
+    for (Py_ssize_t j = 0; j < PySequence_Fast_GET_SIZE(seq); j++) {
+        const long i = PyLong_AsLong(PySequence_Fast_GET_ITEM(seq, j));
+        if (i == -1 && PyErr_Occurred()) {
+            Py_DECREF(seq);
+            return NULL;
+        }
+        if (i < 0 || i >= n) {
+            Py_DECREF(seq);
+            PyErr_Format(PyExc_ValueError, "angles: index %ld is not a coordinate (0 to %zd)", i, n - 1);
+            return NULL;
+        }
+        ang[i] = 1;
+    }
+    Py_DECREF(seq);
+    Py_buffer X, c, M, q, dx;
+    if (get_f64(args[0], &X, k * n, 0, "X") < 0) return NULL;
+    if (get_f64(args[1], &c, n, 0, "c") < 0) goto fail_x;
+    if (get_f64(args[2], &M, n * n, 0, "M") < 0) goto fail_c;
+    if (get_f64(args[4], &q, k, 1, "q") < 0) goto fail_m;
+    if (get_f64(args[5], &dx, k * n, 1, "dx") < 0) goto fail_q;
+    const double *xs = (const double *)X.buf, *cs = (const double *)c.buf, *ms = (const double *)M.buf;
+    double *qs = (double *)q.buf, *ds = (double *)dx.buf;
+    switch (n) { /* n a constant in the common sizes: the loops unrolled */
+#define QUAD_ROWS(N)                                                                               \
+    case N:                                                                                        \
+        quad_rows(N, k, xs, cs, ms, ang, qs, ds);                                                  \
+        break;
+        QUAD_ROWS(1) QUAD_ROWS(2) QUAD_ROWS(3) QUAD_ROWS(4) QUAD_ROWS(5) QUAD_ROWS(6) QUAD_ROWS(8)
+#undef QUAD_ROWS
+    default:
+        quad_rows((int)n, k, xs, cs, ms, ang, qs, ds);
+    }
+    PyBuffer_Release(&dx);
+    PyBuffer_Release(&q);
+    PyBuffer_Release(&M);
+    PyBuffer_Release(&c);
+    PyBuffer_Release(&X);
+    Py_RETURN_NONE;
+fail_q:
+    PyBuffer_Release(&q);
+fail_m:
+    PyBuffer_Release(&M);
+fail_c:
+    PyBuffer_Release(&c);
+fail_x:
+    PyBuffer_Release(&X);
+    return NULL;
+}
+
 static PyMethodDef native_methods[] = {
+    {"quadratic", (PyCFunction)(void (*)(void))native_quadratic, METH_FASTCALL, quadratic_doc},
     {"rhs", (PyCFunction)(void (*)(void))native_rhs, METH_FASTCALL, rhs_doc},
     {"sincos", (PyCFunction)(void (*)(void))native_sincos, METH_FASTCALL, sincos_doc},
     {NULL},

@@ -72,5 +72,8 @@ class Integrator:
 
 def rhs(model_id: int, params: Sequence[float], x: NDArray[np.float64], u: NDArray[np.float64],
         out: NDArray[np.float64], /) -> None: ...
+def quadratic(X: NDArray[np.float64], c: NDArray[np.float64], M: NDArray[np.float64], angles: Sequence[int],
+              q: NDArray[np.float64], dx: NDArray[np.float64], /) -> None:
+    """q, dx = the region guards' quadratic form dx' M dx and dx = X - c (angles wrapped) per row."""
 def sincos(x: NDArray[np.float64], s: NDArray[np.float64], c: NDArray[np.float64], /) -> None:
     """s, c = sin x, cos x elementwise, as the compiled catalogue models compute them."""
