@@ -27,7 +27,7 @@ import pytest
 from conftest import SCRIPTS, dmdl
 
 from dmdl.automaton.batch import BatchExecutor, Sensor
-from dmdl.automaton.ensemble import Perturbations, parse_param, parse_perturb, sample_setup
+from dmdl.automaton.ensemble import Perturbations, parse_param, parse_perturb, sample_setup, sample_setups
 from dmdl.automaton.executor import Executor
 from dmdl.checker import check_file
 from dmdl.plants.batch import row_constants
@@ -90,7 +90,7 @@ def _setup(name: str) -> tuple[Any, Perturbations]:
 
 def batch(name: str) -> Any:
     plan, pert = _setup(name)
-    setups = [sample_setup(plan, pert, SEED, k) for k in range(N)]
+    setups = sample_setups(plan, pert, SEED, range(N))  # a chunk's seeding, as dmdl verify's
     return BatchExecutor(plan, N, x0=np.array([s[0] for s in setups]),
                          constants=row_constants([s[1] for s in setups]) if pert.params else None,
                          sensor=Sensor(pert.noise, pert.quantize),
@@ -235,3 +235,26 @@ def test_a_plant_fault_in_a_batch_says_what_the_single_run_says(status):
     for f in res.fault:
         assert f is not None and f["kind"] == "plant"
         assert f["message"] == ref.fault["message"], (f["message"], ref.fault["message"])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 9, 2**32 + 5, 2**70 + 3, 2**128 + 7])
+def test_a_chunks_seeding_is_numpys_seed_sequence(seed):
+    # sample_setups seeds a chunk's draw streams at once (ensemble._pcg64_states restates
+    # numpy's SeedSequence and PCG64 seeding on arrays): every sample's generator must be
+    # Generator(PCG64(SeedSequence(seed, spawn_key=(k, 0)))), state and draws, whichever path
+    # (samples from 2**32 on take numpy's own)
+    from dmdl.automaton.ensemble import _draw_streams
+
+    ks = [*range(40), 2**31, 2**32 - 1, 2**32, 2**40 + 1]
+    for k, g in zip(ks, _draw_streams(seed, ks)):
+        ref = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(k, 0))))
+        assert g.bit_generator.state == ref.bit_generator.state, k
+        assert g.uniform(-0.1, 0.1, 3).tobytes() == ref.uniform(-0.1, 0.1, 3).tobytes()
+    plan, pert = _setup("swingup.chor")
+    for k, (x0, _, noise) in zip(ks, sample_setups(plan, pert, seed, ks)):
+        ref = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(k, 0))))
+        want = np.array(plan.x0, dtype=float)
+        for _, i, w in pert.starts:
+            want[i] += ref.uniform(-w, w)
+        assert x0.tobytes() == want.tobytes()
+        assert x0.tobytes() == sample_setup(plan, pert, seed, k)[0].tobytes()

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 __all__ = ["SCALAR_MATH_DMDL", "sincos_reference"]
 
-import math
 import struct
 from types import SimpleNamespace
 

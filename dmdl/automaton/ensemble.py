@@ -20,7 +20,7 @@ hand-off times, the failing samples.
 from __future__ import annotations
 
 __all__ = ["Perturbations", "PerturbationError", "Verdict", "SampleOutcome", "parse_perturb", "parse_param",
-           "sample_setup", "run_chunk", "verify", "clopper_pearson", "ChunkJob", "remember_plan", "plan_of",
+           "sample_setup", "sample_setups", "run_chunk", "verify", "clopper_pearson", "ChunkJob", "remember_plan", "plan_of",
            "ClusterError"]
 
 import math
@@ -155,25 +155,116 @@ def _stream(seed: int, k: int, which: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(seed, spawn_key=(k, which))
 
 
+# numpy's SeedSequence (numpy/random/bit_generator.pyx) and PCG64 seeding (pcg64.h), restated to
+# seed the draw streams of a whole chunk at once; tests/test_batch.py holds them to numpy's own
+_MASK32, _MASK128 = 0xFFFFFFFF, (1 << 128) - 1
+_INIT_A, _MULT_A, _INIT_B, _MULT_B = 0x43B0D7E5, 0x931E8875, 0x8B51F9DD, 0x58F38DED
+_MIX_L, _MIX_R = 0xCA01F9DD, 0x4973F715
+_PCG_MULT = (2549297995355413924 << 64) + 4865540595714422341  # PCG_DEFAULT_MULTIPLIER_128
+
+
+def _words32(v: int) -> list[int]:
+    """numpy's ``_int_to_uint32_array``: the 32-bit words of ``v >= 0``, least significant first."""
+    out = [v & _MASK32]
+    v >>= 32
+    while v:
+        out.append(v & _MASK32)
+        v >>= 32
+    return out
+
+
+def _pcg64_states(seed: int, ks: Sequence[int], which: int) -> list[tuple[int, int]]:
+    """``(state, inc)`` of ``PCG64(SeedSequence(seed, spawn_key=(k, which)))`` for every ``k``
+    (each below 2**32, ``seed >= 0``), the SeedSequence hashing done on arrays: its multipliers
+    run through the same sequence for every entropy, so only the values are per sample."""
+    u32 = np.uint32
+    run = _words32(seed)
+    run += [0] * (4 - len(run))  # a spawn key pads the run entropy to the pool size (numpy 1.19)
+    K = len(ks)
+    cols = [np.full(K, w, u32) for w in run] + [np.asarray(ks, dtype=np.int64).astype(u32), np.full(K, which, u32)]
+    hc = _INIT_A
+
+    def hashmix(v: NDArray) -> NDArray:
+        nonlocal hc
+        v = v ^ u32(hc)
+        hc = (hc * _MULT_A) & _MASK32
+        v = v * u32(hc)
+        return v ^ (v >> u32(16))
+
+    def mix(x: NDArray, y: NDArray) -> NDArray:
+        r = u32(_MIX_L) * x - u32(_MIX_R) * y
+        return r ^ (r >> u32(16))
+
+    pool = [hashmix(cols[i]) for i in range(4)]
+    for i_src in range(4):
+        for i_dst in range(4):
+            if i_src != i_dst:
+                pool[i_dst] = mix(pool[i_dst], hashmix(pool[i_src]))
+    for i_src in range(4, len(cols)):
+        for i_dst in range(4):
+            pool[i_dst] = mix(pool[i_dst], hashmix(cols[i_src]))
+    # generate_state(4, uint64): 8 words, pairs joined little-endian
+    hb, out = _INIT_B, []
+    for i in range(8):
+        v = pool[i % 4] ^ u32(hb)
+        hb = (hb * _MULT_B) & _MASK32
+        v = v * u32(hb)
+        out.append((v ^ (v >> u32(16))).astype(np.uint64))
+    w = [(out[2 * j] | (out[2 * j + 1] << np.uint64(32))).tolist() for j in range(4)]
+    states = []
+    for w0, w1, w2, w3 in zip(*w):
+        # pcg_setseq_128_srandom_r: state 0, one step, add the seed, one step
+        inc = ((((w2 << 64) | w3) << 1) | 1) & _MASK128
+        st = (((inc + ((w0 << 64) | w1)) & _MASK128) * _PCG_MULT + inc) & _MASK128
+        states.append((st, inc))
+    return states
+
+
+def _draw_streams(seed: int, ks: Sequence[int]) -> Iterable[np.random.Generator]:
+    """Sample ``k``'s draw generator, ``Generator(PCG64(_stream(seed, k, 0)))``, for each ``k``
+    in turn: one generator re-seeded for each (draw from it before asking for the next), at a
+    quarter of the cost of making each; samples past 2**32 are made the plain way."""
+    fast = seed >= 0 and all(0 <= k <= _MASK32 for k in ks)
+    if not fast:
+        for k in ks:
+            yield np.random.Generator(np.random.PCG64(_stream(seed, k, 0)))
+        return
+    bg = np.random.PCG64(0)
+    gen = np.random.Generator(bg)
+    for st, inc in _pcg64_states(seed, ks, 0):
+        bg.state = {"bit_generator": "PCG64", "state": {"state": st, "inc": inc}, "has_uint32": 0, "uinteger": 0}
+        yield gen
+
+
 def sample_setup(plan: Any, pert: Perturbations, seed: int,
                  k: int) -> tuple[NDArray, Any, np.random.Generator | None]:
     """Sample ``k``'s start state, simulated plant and sensor-noise generator (None without
     noise: a generator is made only for a stream that is drawn from)."""
-    x0 = np.array(plan.x0, dtype=float)
-    plant = plan.plant
-    if pert.starts or pert.params:
-        draws = np.random.Generator(np.random.PCG64(_stream(seed, k, 0)))
-        for _, i, w in pert.starts:
-            x0[i] += draws.uniform(-w, w)
-        if pert.params:
-            values = dict(plant.params)
-            for name, w, rel in pert.params:
-                base = float(plant.params[name])
-                width = w * abs(base) if rel else w
-                values[name] = base + draws.uniform(-width, width)
-            plant = type(plant)(u_max=plant.u_max, **values)
-    noise = np.random.Generator(np.random.PCG64(_stream(seed, k, 1))) if pert.noise > 0 else None
-    return x0, plant, noise
+    return sample_setups(plan, pert, seed, [k])[0]
+
+
+def sample_setups(plan: Any, pert: Perturbations, seed: int,
+                  ks: Sequence[int]) -> list[tuple[NDArray, Any, np.random.Generator | None]]:
+    """:func:`sample_setup` for each sample of ``ks`` (a chunk's, seeded together)."""
+    draws = iter(_draw_streams(seed, ks)) if (pert.starts or pert.params) else None
+    out = []
+    for k in ks:
+        x0 = np.array(plan.x0, dtype=float)
+        plant = plan.plant
+        if draws is not None:
+            g = next(draws)
+            for _, i, w in pert.starts:
+                x0[i] += g.uniform(-w, w)
+            if pert.params:
+                values = dict(plant.params)
+                for name, w, rel in pert.params:
+                    base = float(plant.params[name])
+                    width = w * abs(base) if rel else w
+                    values[name] = base + g.uniform(-width, width)
+                plant = type(plant)(u_max=plant.u_max, **values)
+        noise = np.random.Generator(np.random.PCG64(_stream(seed, k, 1))) if pert.noise > 0 else None
+        out.append((x0, plant, noise))
+    return out
 
 
 @dataclass(frozen=True)
@@ -248,7 +339,7 @@ def run_chunk(job: ChunkJob) -> ChunkResult:
     plan = plan_of(job.source, job.filename, job.pert.delay)
     pert = job.pert
     ks = range(job.k0, job.k1)
-    setups = [sample_setup(plan, pert, job.seed, k) for k in ks]
+    setups = sample_setups(plan, pert, job.seed, ks)
     x0 = np.array([s[0] for s in setups])
     constants = row_constants([s[1] for s in setups]) if pert.params else None
     rngs = [s[2] for s in setups] if pert.noise > 0 else None
