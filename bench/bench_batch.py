@@ -3,10 +3,12 @@
 What a user would otherwise write is a loop of single runs: one `Executor` on one `SimBackend`
 per perturbed start, exactly what `dmdl run --sample K` does (the compiled integrator, the same
 controllers, the same checks).  Both run the same samples here; the loop runs a subset (it is
-slow) and its time per trajectory is compared with the batch's.  Two ratios are printed: per
+slow) and its time per trajectory is compared with the batch's.  The ratios printed: per
 trajectory of wall time (the batch on every core, as `dmdl verify` runs by default, against the
-loop on one), and per core (the batch's CPU time per trajectory against the loop's), and the
-agreement of the samples both ran (statuses, transitions, final states).
+loop on one; the loop runs half before the batch and half after), per core (the verification's
+CPU time per trajectory against the loop's), and per core again with one chunk (`run_chunk`, a
+worker's whole job) and a slice of the loop interleaved in rounds in this process, the figure
+least moved by this machine's drifting speed; and the agreement of the samples both ran.
 
 Cases (issue 12's targets on a 2-core machine): 10^5 ten-second trajectories of the rotary
 balance hold at 60 Hz (start within +-3 deg of upright), and 10^4 of scripts/swingup.chor
@@ -25,6 +27,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
@@ -34,7 +37,8 @@ import numpy as np  # noqa: E402 (after the BLAS thread count)
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dmdl.automaton.ensemble import Perturbations, parse_perturb, remember_plan, sample_setup, verify  # noqa: E402
+from dmdl.automaton.ensemble import (  # noqa: E402
+    ChunkJob, Perturbations, parse_perturb, remember_plan, run_chunk, sample_setup, verify)
 from dmdl.automaton.executor import Executor  # noqa: E402
 from dmdl.checker import check_bytes  # noqa: E402
 from dmdl.plants.sim import SimBackend  # noqa: E402
@@ -61,7 +65,7 @@ def case(name: str, source: str, width: str, n: int, loop_n: int, workers: int) 
     pert = Perturbations((parse_perturb(width, plan.plant),))
     statuses: list[str] = []
 
-    def single_runs(ks: range) -> float:
+    def single_runs(ks: range, record: bool = True) -> float:
         # the loop: single runs of samples ks, in this process
         t1 = time.perf_counter()
         for k in ks:
@@ -69,7 +73,8 @@ def case(name: str, source: str, width: str, n: int, loop_n: int, workers: int) 
             p = copy.copy(plan)
             p.x0, p.atoms = x0, list(plan.atoms)
             r = Executor(p, SimBackend(plant, plan.rate_hz, u_max=plan.u_max)).run()
-            statuses.append(r.status)
+            if record:
+                statuses.append(r.status)
         return time.perf_counter() - t1
 
     # half the loop before the batch and half after: this machine's speed drifts within seconds,
@@ -92,7 +97,11 @@ def case(name: str, source: str, width: str, n: int, loop_n: int, workers: int) 
     print(f"  batch  {wall:8.2f} s wall  {n / wall:9.0f} trajectories/s   cpu {cpu:7.2f} s ({cpu / n * 1e3:.3f} ms each)")
     print(f"  loop   {loop:8.2f} s for {loop_n}  {loop_n / loop:9.0f} trajectories/s   ({per_loop * 1e3:.3f} ms each)")
     print(f"  ratio per trajectory (wall, batch on {workers} cores vs loop on 1): {per_loop / per_batch:6.1f}x")
-    print(f"  ratio per core (cpu per trajectory):                             {per_loop / (cpu / n):6.1f}x")
+    print(f"  ratio per core (cpu per trajectory, the whole verification):     {per_loop / (cpu / n):6.1f}x")
+    chunk_t, loop_t, rounds = interleaved(source, name, plan, pert, min(n, 4000), loop_n, single_runs)
+    print(f"  ratio per core, in this process, {len(rounds)} rounds of one chunk (run_chunk, as a worker runs it) "
+          f"and {loop_n // len(rounds)} single runs interleaved: {loop_t / chunk_t:6.1f}x "
+          f"(rounds {min(rounds):.1f}x to {max(rounds):.1f}x)")
     print(f"  verdict {v.successes}/{v.samples}; statuses of the {loop_n} looped samples agree: {agree}/{loop_n}")
     m = min(n, 2000)
     # interleaved, the best of three of each: this machine's speed drifts within seconds
@@ -104,6 +113,28 @@ def case(name: str, source: str, width: str, n: int, loop_n: int, workers: int) 
           f"{per_traj * 1e3:.3f} ms per trajectory ({per_row * 1e3:.3f} ms row by row, "
           f"{per_row / per_traj:.2f}x); while the batch integrates as a single run does, "
           f"its per-core ratio cannot exceed {per_loop / per_traj:.0f}x")
+
+
+def interleaved(source: str, name: str, plan: Any, pert: Perturbations, m: int, loop_n: int,
+                single_runs: Any, count: int = 4) -> tuple[float, float, list[float]]:
+    """CPU time per trajectory of a chunk of ``m`` samples (:func:`run_chunk`, a worker's whole
+    job: seeding, the batch, the outcomes) and of a single run, measured in ``count`` rounds of
+    one chunk then ``loop_n / count`` single runs, so that a drift of this machine's speed
+    weighs on both alike; and each round's ratio."""
+    chunk_t = loop_t = 0.0
+    rounds = []
+    per = max(1, loop_n // count)
+    for r in range(count):
+        job = ChunkJob(source, name, pert, 1, r * m, (r + 1) * m, None)
+        c = time.process_time()
+        run_chunk(job)
+        ct = (time.process_time() - c) / m
+        c = time.process_time()
+        single_runs(range(r * per, (r + 1) * per), record=False)
+        lt = (time.process_time() - c) / per
+        chunk_t, loop_t = chunk_t + ct, loop_t + lt
+        rounds.append(lt / ct)
+    return chunk_t / count, loop_t / count, rounds
 
 
 def integration_share(plan: object, pert: Perturbations, n: int, *,
