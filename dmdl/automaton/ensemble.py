@@ -223,7 +223,7 @@ def _pcg64_states(seed: int, ks: Sequence[int], which: int) -> list[tuple[int, i
 def _draw_streams(seed: int, ks: Sequence[int]) -> Iterable[np.random.Generator]:
     """Sample ``k``'s draw generator, ``Generator(PCG64(_stream(seed, k, 0)))``, for each ``k``
     in turn: one generator re-seeded for each (draw from it before asking for the next), at a
-    quarter of the cost of making each; samples past 2**32 are made the plain way."""
+    sixth of the cost of making each; samples past 2**32 are made the plain way."""
     fast = seed >= 0 and all(0 <= k <= _MASK32 for k in ks)
     if not fast:
         for k in ks:
