@@ -8,7 +8,7 @@
 #include "dmdl_math.h" /* dmdl_sin, dmdl_cos: the same bits scalar and vectorised */
 
 /* dmdl.plants.pendulum:DampedPendulum ((2.5)); k = (damping) */
-DMDL_INLINE static void
+static DMDL_INLINE void
 f_dampedpendulum(const double *k, const double *x, const double *u, double *dx)
 {
     dx[0] = x[1];
@@ -16,7 +16,7 @@ f_dampedpendulum(const double *k, const double *x, const double *u, double *dx)
 }
 
 /* dmdl.plants.kinematic:DoubleIntegrator ((2.2)); k = () */
-DMDL_INLINE static void
+static DMDL_INLINE void
 f_doubleintegrator(const double *k, const double *x, const double *u, double *dx)
 {
     (void)k;
@@ -25,7 +25,7 @@ f_doubleintegrator(const double *k, const double *x, const double *u, double *dx
 }
 
 /* dmdl.plants.kinematic:Torus (Section 2.2); k = () */
-DMDL_INLINE static void
+static DMDL_INLINE void
 f_torus(const double *k, const double *x, const double *u, double *dx)
 {
     (void)k;
@@ -34,7 +34,7 @@ f_torus(const double *k, const double *x, const double *u, double *dx)
 }
 
 /* dmdl.plants.kinematic:AnalogCounter (Section 2.1); k = () */
-DMDL_INLINE static void
+static DMDL_INLINE void
 f_analogcounter(const double *k, const double *x, const double *u, double *dx)
 {
     (void)k;
@@ -42,7 +42,7 @@ f_analogcounter(const double *k, const double *x, const double *u, double *dx)
 }
 
 /* dmdl.plants.cart:CartPendulum ((3.19)/(4.1)); k = () */
-DMDL_INLINE static void
+static DMDL_INLINE void
 f_cartpendulum(const double *k, const double *x, const double *u, double *dx)
 {
     (void)k;
@@ -53,7 +53,7 @@ f_cartpendulum(const double *k, const double *x, const double *u, double *dx)
 }
 
 /* dmdl.plants.rotary:RotaryPendulum ((3.16), corrected); k = (w0sq, b) */
-DMDL_INLINE static void
+static DMDL_INLINE void
 f_rotarypendulum(const double *k, const double *x, const double *u, double *dx)
 {
     const double t0 = dmdl_sin(x[2]);
@@ -65,7 +65,7 @@ f_rotarypendulum(const double *k, const double *x, const double *u, double *dx)
 }
 
 /* dmdl.plants.rotary_double:RotaryDoublePendulum ((3.11)); k = (J2, I3, c, k2, k3, g, L1, mu2, mu3) */
-DMDL_INLINE static void
+static DMDL_INLINE void
 f_rotarydoublependulum(const double *k, const double *x, const double *u, double *dx)
 {
     const double t0 = dmdl_sin(x[2]);
@@ -87,7 +87,7 @@ f_rotarydoublependulum(const double *k, const double *x, const double *u, double
 }
 
 /* dmdl.plants.chapter5:BallBeamCart ((5.2)); k = (m5, g, m3l3, I5, I3, Ib, F33) */
-DMDL_INLINE static void
+static DMDL_INLINE void
 f_ballbeamcart(const double *k, const double *x, const double *u, double *dx)
 {
     const double t0 = dmdl_sin(x[2]);
@@ -106,7 +106,7 @@ f_ballbeamcart(const double *k, const double *x, const double *u, double *dx)
 }
 
 /* dmdl.plants.chapter5:CartDoublePendulum ((5.6)); k = (J2, I3, c, k2, k3, g, L1, mu2, mu3) */
-DMDL_INLINE static void
+static DMDL_INLINE void
 f_cartdoublependulum(const double *k, const double *x, const double *u, double *dx)
 {
     const double t0 = dmdl_sin((x[2] - x[4]));

@@ -742,8 +742,7 @@ PyDoc_STRVAR(sincos_doc,
 "sincos(x, s, c)\n\n"
 "s[i], c[i] = sin x[i], cos x[i] as the compiled catalogue models compute them (dmdl_math.h:\n"
 "fdlibm's reduction and kernels, within an ulp; 0 and 1 for |x| >= 2**50, NaN for NaN and the\n"
-"infinities).  x, s and\n"
-"c: C-contiguous float64 buffers of one length; s and c writable.");
+"infinities).  x, s and c: C-contiguous float64 buffers of one length; s and c writable.");
 
 static PyObject *
 native_sincos(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nargs)

@@ -179,7 +179,7 @@ def generate_catalogue() -> str:
         ident = _c_ident(key)
         consts = " ".join(tr.constants)
         fn = c_function(ident, tr, f"{key} ({plant.source}); k = ({', '.join(tr.constants)})", _TRIG)
-        parts.append(fn.replace("static void\n", "DMDL_INLINE static void\n", 1))
+        parts.append(fn.replace("static void\n", "static DMDL_INLINE void\n", 1))
         rows.append(f'    {{"{key}", {ident}, {tr.n}, {tr.m}, {len(tr.constants)}, "{consts}"}},')
         lanes.append(f"DMDL_LANES({ident}, {tr.n}, {tr.m})")
         lane_rows.append(f"    {ident}_lanes,")
