@@ -735,7 +735,8 @@ def test_the_bits_do_not_depend_on_the_vector_instructions(tmp_path):
 # -- the region guards' quadratic form ------------------------------------------------------
 
 
-def _quadratic_reference(x: list[float], c: list[float], M: np.ndarray, angles: tuple[int, ...]) -> tuple[float, list[float]]:
+def _quadratic_reference(x: list[float], c: list[float], M: np.ndarray,
+                         angles: tuple[int, ...]) -> tuple[float, list[float]]:
     # Python floats, in index order: the wrap is the single run's ((d + pi) % (2 pi) - pi)
     d = [xi - ci for xi, ci in zip(x, c)]
     for i in angles:

@@ -20,8 +20,8 @@ hand-off times, the failing samples.
 from __future__ import annotations
 
 __all__ = ["Perturbations", "PerturbationError", "Verdict", "SampleOutcome", "parse_perturb", "parse_param",
-           "sample_setup", "sample_setups", "run_chunk", "verify", "clopper_pearson", "ChunkJob", "remember_plan", "plan_of",
-           "ClusterError"]
+           "sample_setup", "sample_setups", "run_chunk", "verify", "clopper_pearson", "ChunkJob", "remember_plan",
+           "plan_of", "ClusterError"]
 
 import math
 import os
