@@ -165,8 +165,10 @@ int dop853_sample_keep(dop853 *s, double t0, double t1, const double *y0, const 
 /* Rows integrated side by side by dop853_sample_rows(), and the largest state and input sizes
  * it takes (larger models go row by row through dop853_sample_keep()). */
 #define DOP853_LANES 8
+#define DOP853_LANES_MAX_N 8
+#define DOP853_LANES_MAX_M 4
 
-/* The 8-lane code compiled also for AVX-512 and AVX2 and chosen when the program starts (GCC's
+/* The 8-row code, compiled also for AVX-512 and AVX2 and chosen when the module loads (GCC's
  * target_clones, an ELF ifunc), so it is vectorised on the machine that runs it and still runs
  * on any x86-64.  The bits do not depend on the clone: no fused multiply-adds
  * (-ffp-contract=off), and vector adds, multiplies, divides and square roots round as scalar
@@ -177,8 +179,6 @@ int dop853_sample_keep(dop853 *s, double t0, double t1, const double *y0, const 
 #else
 #define DOP853_CLONES
 #endif
-#define DOP853_LANES_MAX_N 8
-#define DOP853_LANES_MAX_M 4
 
 /* The vector field of DOP853_LANES rows at once, in columns: lane l's state is
  * x[i * DOP853_LANES + l] (i < n), its input u[j * DOP853_LANES + l] (j < m), its constants
