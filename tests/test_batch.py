@@ -238,23 +238,29 @@ def test_a_plant_fault_in_a_batch_says_what_the_single_run_says(status):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 9, 2**32 + 5, 2**70 + 3, 2**128 + 7])
-def test_a_chunks_seeding_is_numpys_seed_sequence(seed):
+def test_a_chunks_seeding_is_numpys_seed_sequence(seed, monkeypatch):
     # sample_setups seeds a chunk's draw streams at once (ensemble._pcg64_states restates
     # numpy's SeedSequence and PCG64 seeding on arrays): every sample's generator must be
-    # Generator(PCG64(SeedSequence(seed, spawn_key=(k, 0)))), state and draws, whichever path
-    # (samples from 2**32 on take numpy's own)
-    from dmdl.automaton.ensemble import _draw_streams
+    # Generator(PCG64(SeedSequence(seed, spawn_key=(k, 0)))), state and draws, on the arrays'
+    # path (a chunk) and on numpy's (a few samples, or samples from 2**32 on)
+    from dmdl.automaton import ensemble
 
-    ks = [*range(40), 2**31, 2**32 - 1, 2**32, 2**40 + 1]
-    for k, g in zip(ks, _draw_streams(seed, ks)):
-        ref = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(k, 0))))
-        assert g.bit_generator.state == ref.bit_generator.state, k
-        assert g.uniform(-0.1, 0.1, 3).tobytes() == ref.uniform(-0.1, 0.1, 3).tobytes()
+    calls = []
+    states = ensemble._pcg64_states
+    monkeypatch.setattr(ensemble, "_pcg64_states", lambda *a: calls.append(len(a[1])) or states(*a))
+    chunk = [*range(ensemble._FEW + 10), 2**31, 2**32 - 1]
+    for ks, arrays in ((chunk, True), ([2**32, 2**40 + 1, *range(80)], False), ([0, 7, 2**31], False)):
+        calls.clear()
+        for k, g in zip(ks, ensemble._draw_streams(seed, ks)):
+            ref = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(k, 0))))
+            assert g.bit_generator.state == ref.bit_generator.state, k
+            assert g.uniform(-0.1, 0.1, 3).tobytes() == ref.uniform(-0.1, 0.1, 3).tobytes()
+        assert calls == ([len(ks)] if arrays else [])
     plan, pert = _setup("swingup.chor")
-    for k, (x0, _, noise) in zip(ks, sample_setups(plan, pert, seed, ks)):
+    for k, (x0, _, noise) in zip(chunk, sample_setups(plan, pert, seed, chunk)):
         ref = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(k, 0))))
         want = np.array(plan.x0, dtype=float)
         for _, i, w in pert.starts:
             want[i] += ref.uniform(-w, w)
         assert x0.tobytes() == want.tobytes()
-        assert x0.tobytes() == sample_setup(plan, pert, seed, k)[0].tobytes()
+        assert x0.tobytes() == sample_setup(plan, pert, seed, k)[0].tobytes()  # one alone: numpy's path

@@ -161,6 +161,7 @@ _MASK32, _MASK128 = 0xFFFFFFFF, (1 << 128) - 1
 _INIT_A, _MULT_A, _INIT_B, _MULT_B = 0x43B0D7E5, 0x931E8875, 0x8B51F9DD, 0x58F38DED
 _MIX_L, _MIX_R = 0xCA01F9DD, 0x4973F715
 _PCG_MULT = (2549297995355413924 << 64) + 4865540595714422341  # PCG_DEFAULT_MULTIPLIER_128
+_FEW = 64  # below about this many samples one SeedSequence each is cheaper than the arrays' setup
 
 
 def _words32(v: int) -> list[int]:
@@ -223,8 +224,9 @@ def _pcg64_states(seed: int, ks: Sequence[int], which: int) -> list[tuple[int, i
 def _draw_streams(seed: int, ks: Sequence[int]) -> Iterable[np.random.Generator]:
     """Sample ``k``'s draw generator, ``Generator(PCG64(_stream(seed, k, 0)))``, for each ``k``
     in turn: one generator re-seeded for each (draw from it before asking for the next), at a
-    sixth of the cost of making each; samples past 2**32 are made the plain way."""
-    fast = seed >= 0 and all(0 <= k <= _MASK32 for k in ks)
+    sixth of the cost of making each.  A few samples (a single run's one: the arrays' fixed cost
+    is then the larger), and samples past 2**32, are made the plain way."""
+    fast = len(ks) >= _FEW and seed >= 0 and all(0 <= k <= _MASK32 for k in ks)
     if not fast:
         for k in ks:
             yield np.random.Generator(np.random.PCG64(_stream(seed, k, 0)))

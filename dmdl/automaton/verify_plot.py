@@ -49,7 +49,7 @@ def plot_basin(plan: Any, pert: Any, verdict: Any, path: Path, *, force: bool = 
     """Success and failure of every sample at its start, on the two most perturbed coordinates
     (the widest ``--perturb``), over the certified region of the hold the starts lie in and its
     linear region L (the set where the hold's input is unsaturated), sliced through the start."""
-    from dmdl.automaton.ensemble import sample_setup
+    from dmdl.automaton.ensemble import sample_setups
     from dmdl.automaton.plot import save_figure
 
     if not pert.starts:
@@ -61,7 +61,7 @@ def plot_basin(plan: Any, pert: Any, verdict: Any, path: Path, *, force: bool = 
     # every sample run (a partial verdict's need not be 0..n-1), not the failures kept for the JSON
     ks = [k for k, _ in verdict.ran]
     n = len(ks)
-    starts = np.array([sample_setup(plan, pert, verdict.seed, k)[0] for k in ks]).reshape(n, -1)
+    starts = np.array([s[0] for s in sample_setups(plan, pert, verdict.seed, ks)]).reshape(n, -1)
     ok = np.array([good for _, good in verdict.ran], dtype=bool)
     fig, ax = plt.subplots(figsize=(6.4, 5.2), dpi=110)
     xs = starts[:, idx[0]]
