@@ -219,14 +219,12 @@ def quadratic_form(M: NDArray, c: NDArray, ang_i: list[int]) -> Any:
     there (``dmdl.plants._native.quadratic``: the same wrap, to the bit, and the sums in index
     order, not in whichever order a BLAS kernel picks), 20 to 40 us for 4000 rows against numpy's
     150 us on the hot path of every hold's region guard; else in numpy."""
-    import os
-
     from dmdl.plants import integrate
 
     M = np.ascontiguousarray(M, dtype=float)
     c = np.ascontiguousarray(c, dtype=float)
     native = integrate._native
-    if native is None or os.environ.get("DMDL_NATIVE", "1").strip() == "0":
+    if native is None or not integrate.native_wanted():
         MT = np.ascontiguousarray(M.T)
         return lambda X: _quadratic(X, c, ang_i, MT)
     angles = tuple(ang_i)

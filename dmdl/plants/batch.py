@@ -41,6 +41,7 @@ from dmdl.plants.integrate import (
     _MIN_FACTOR,
     _SAFETY,
     native_model,
+    native_wanted,
 )
 from dmdl.plants.model import NUMPY_MATH
 
@@ -264,10 +265,8 @@ def batch_integrator(plant: Plant, constants: NDArray | None = None, *, native: 
                      **kwargs: Any) -> BatchIntegrator | NativeBatchIntegrator:
     """The fastest batch integrator available for ``plant``: compiled when the plant has a C
     model (and ``native`` is not False, nor ``DMDL_NATIVE=0``), else numpy."""
-    import os
-
     if native is None:
-        native = os.environ.get("DMDL_NATIVE", "1").strip() != "0"
+        native = native_wanted()
     if native:
         try:
             return NativeBatchIntegrator(plant, constants, **kwargs)

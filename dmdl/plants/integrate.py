@@ -36,6 +36,7 @@ __all__ = [
     "StepBudgetExceeded",
     "native_available",
     "native_model",
+    "native_wanted",
     "native_reason",
 ]
 
@@ -316,6 +317,12 @@ def native_available() -> bool:
     return _native is not None
 
 
+def native_wanted() -> bool:
+    """False when the environment sets ``DMDL_NATIVE=0`` (the Python paths everywhere, e.g. to
+    compare them with the compiled ones); the default for every ``native=None``."""
+    return os.environ.get("DMDL_NATIVE", "1").strip() != "0"
+
+
 def native_model(plant: Plant) -> NativeSpec | None:
     """How the compiled integrator evaluates ``plant`` (see :class:`NativeSpec`), or None when it
     must be integrated in Python (:func:`native_reason` says why)."""
@@ -325,7 +332,7 @@ def native_model(plant: Plant) -> NativeSpec | None:
 
 def native_reason(plant: Plant) -> str:
     """Which integrator runs ``plant`` and why, in words (for ``dmdl plants NAME``)."""
-    if os.environ.get("DMDL_NATIVE", "1").strip() == "0":
+    if not native_wanted():
         return "Python (DMDL_NATIVE=0)"
     spec = _resolve(plant)
     if isinstance(spec, NativeSpec):

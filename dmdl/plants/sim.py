@@ -19,7 +19,6 @@ from __future__ import annotations
 # Backend is the interface (dmdl.automaton.backend), re-exported where it used to live
 __all__ = ["Backend", "SimBackend", "quantize_angles", "sample_fault", "too_stiff"]
 
-import os
 from collections import deque
 from collections.abc import Callable
 from dataclasses import replace
@@ -44,6 +43,7 @@ from dmdl.plants.integrate import (
     _error_not_finite,
     _step_underflow,
     native_available,
+    native_wanted,
 )
 
 
@@ -159,7 +159,7 @@ class SimBackend(Backend):
         self.divergence = divergence
         required = bool(native)
         if native is None:
-            native = os.environ.get("DMDL_NATIVE", "1").strip() != "0"
+            native = native_wanted()
         fast = None
         if native:
             fast = NativeIntegrator.for_plant(plant, rtol=rtol, atol=atol, u_max=self._u_max, divergence=divergence,
