@@ -738,6 +738,23 @@ native_rhs(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_NONE;
 }
 
+/* How many doubles a C-contiguous buffer holds (its size is then checked, and its format, by
+ * get_f64), or -1 with a TypeError. */
+static Py_ssize_t
+f64_count(PyObject *obj, const char *what)
+{
+    Py_buffer v;
+    if (PyObject_GetBuffer(obj, &v, PyBUF_C_CONTIGUOUS) < 0) {
+        PyErr_Clear();
+        PyErr_Format(PyExc_TypeError, "%s: expected a C-contiguous float64 buffer, got %.100s", what,
+                     Py_TYPE(obj)->tp_name);
+        return -1;
+    }
+    const Py_ssize_t n = v.len / (Py_ssize_t)sizeof(double);
+    PyBuffer_Release(&v);
+    return n;
+}
+
 PyDoc_STRVAR(sincos_doc,
 "sincos(x, s, c)\n\n"
 "s[i], c[i] = sin x[i], cos x[i] as the compiled catalogue models compute them (dmdl_math.h:\n"
@@ -751,10 +768,9 @@ native_sincos(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t nar
         PyErr_Format(PyExc_TypeError, "sincos() takes 3 arguments (x, s, c), got %zd", nargs);
         return NULL;
     }
+    const Py_ssize_t count = f64_count(args[0], "x");
+    if (count < 0) return NULL;
     Py_buffer x, sv, cv;
-    if (PyObject_GetBuffer(args[0], &x, PyBUF_SIMPLE) < 0) return NULL;
-    const Py_ssize_t count = x.len / (Py_ssize_t)sizeof(double);
-    PyBuffer_Release(&x);
     if (get_f64(args[0], &x, count, 0, "x") < 0) return NULL;
     if (get_f64(args[1], &sv, count, 1, "s") < 0) {
         PyBuffer_Release(&x);
@@ -840,18 +856,14 @@ native_quadratic(PyObject *Py_UNUSED(module), PyObject *const *args, Py_ssize_t 
         PyErr_Format(PyExc_TypeError, "quadratic() takes 6 arguments (X, c, M, angles, q, dx), got %zd", nargs);
         return NULL;
     }
-    Py_buffer cv;
-    if (PyObject_GetBuffer(args[1], &cv, PyBUF_SIMPLE) < 0) return NULL;
-    const Py_ssize_t n = cv.len / (Py_ssize_t)sizeof(double);
-    PyBuffer_Release(&cv);
+    const Py_ssize_t n = f64_count(args[1], "c");
+    if (n < 0) return NULL;
     if (n < 1 || n > MAX_STATES) {
         PyErr_Format(PyExc_ValueError, "c: expected 1 to %d coordinates, got %zd", MAX_STATES, n);
         return NULL;
     }
-    Py_buffer qv;
-    if (PyObject_GetBuffer(args[4], &qv, PyBUF_SIMPLE) < 0) return NULL;
-    const Py_ssize_t k = qv.len / (Py_ssize_t)sizeof(double);
-    PyBuffer_Release(&qv);
+    const Py_ssize_t k = f64_count(args[4], "q");
+    if (k < 0) return NULL;
     int ang[MAX_STATES] = {0};
     PyObject *seq = PySequence_Fast(args[3], "angles: expected a sequence of coordinate indices");
     if (seq == NULL) return NULL;
